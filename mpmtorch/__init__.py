@@ -4,16 +4,16 @@ Importing loads the compiled extension (``mpmtorch._C``). If it is missing, the 
 builds it, unless ``MPMTORCH_BACKEND=reference`` is set, which selects the pure-torch ops explicitly.
 """
 
-from . import _extension
+from .ops import extension as _extension
 
 if _extension.load():
-    from . import ops as _ops
+    from .ops import functions as _ops
 
     _ops.register()
 
-from .controls import CONTROL_MODES, ControlSchedule, apply_control  # noqa: E402
-from .grid import Grid, Wall, Walls  # noqa: E402
-from .materials import (  # noqa: E402
+from .control.controls import CONTROL_MODES, ControlSchedule, apply_control  # noqa: E402
+from .physics.grid import Grid, Wall, Walls  # noqa: E402
+from .physics.materials import (  # noqa: E402
     FixedCorotated,
     Fluid,
     Material,
@@ -22,10 +22,10 @@ from .materials import (  # noqa: E402
     TorchStress,
     lame_parameters,
 )
-from .ops import BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, substep  # noqa: E402
-from .particles import Particles, State  # noqa: E402
-from .simulator import Body, Rollout, Simulator  # noqa: E402
-from .stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning, cfl_dt  # noqa: E402
+from .ops.functions import BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, substep  # noqa: E402
+from .physics.particles import Particles, State  # noqa: E402
+from .physics.simulator import Body, Rollout, Simulator  # noqa: E402
+from .physics.stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning, cfl_dt  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -105,11 +105,11 @@ step "tests/test_cuda.py"
 timeout 420 "$PY" -m pytest -q -rs tests/test_cuda.py -p no:cacheprovider || status=1
 
 step "benchmark on the GPU"
-if [ -f mpmtorch/bench.py ]; then
+if [ -f mpmtorch/bench/ops.py ]; then
   # shellcheck disable=SC2086
   timeout 180 "$PY" -m mpmtorch.bench --device cuda ${MPMTORCH_BENCH_ARGS:-} || status=1
 else
-  echo "gpu_check: mpmtorch/bench.py is not in this tree; benchmark skipped"
+  echo "gpu_check: mpmtorch/bench/ops.py is not in this tree; benchmark skipped"
 fi
 
 step "compute-sanitizer memcheck on small tests"

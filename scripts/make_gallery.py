@@ -29,12 +29,12 @@ import torch
 from omegaconf import OmegaConf
 from PIL import Image, ImageSequence
 
-from mpmtorch import metrics as shape_metrics
-from mpmtorch import render
+from mpmtorch.pictures import metrics as shape_metrics
+from mpmtorch.pictures import render
 from mpmtorch import shapes as shp
 from mpmtorch.app import build
 from mpmtorch.app.pictures import PictureContext
-from mpmtorch.pointcloud_io import load_particles
+from mpmtorch.shapes.pointcloud_io import load_particles
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PANEL_PX = 128  # pixels per picture side: 4 per cell on the 32-cell grid

@@ -117,9 +117,9 @@ def reference_scorer(ref_cfg):
     """A function (run dir) -> ref_loss, ref_iou, ref_ejected: the final particles scored on one common grid."""
     from mpmtorch.app import build
     from mpmtorch.app.pictures import PictureContext
-    from mpmtorch.grid import Grid
-    from mpmtorch.losses import GridMassLoss
-    from mpmtorch.pointcloud_io import load_particles
+    from mpmtorch.physics.grid import Grid
+    from mpmtorch.control.losses import GridMassLoss
+    from mpmtorch.shapes.pointcloud_io import load_particles
 
     grid = Grid.square(int(ref_cfg.n_cells))
     cache = {}

@@ -84,8 +84,8 @@ def rollout_case(dtype=torch.float64, E=100.0, nu=0.3, cfl=0.5, dt=None, dt_poli
                  control=None, steps=STEPS, out_of_domain="clamp", walls="slip", push=0.0) -> dict:
     """One rollout; returns {'status', 'note', ...}."""
     import mpmtorch
-    from mpmtorch.stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning
-    from mpmtorch.stencil import margins
+    from mpmtorch.physics.stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning
+    from mpmtorch.ops.stencil import margins
 
     grid, p = make_body(dtype, E, nu)
     if push:

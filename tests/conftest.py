@@ -4,7 +4,7 @@ One devices x dtypes table (STYLE rule 7): every op test is parametrized over ``
 CUDA cases skip with a reason on a machine without a GPU, or when the extension was built without CUDA kernels.
 
 Particle sets live on a grid ``Grid(origin, dx, res)``; positions are drawn in grid coordinates xi = (x - origin)/dx
-inside the region where a particle's B-spline stencil fits the grid (``mpmtorch.stencil.margins``):
+inside the region where a particle's B-spline stencil fits the grid (``mpmtorch.ops.stencil.margins``):
 quadratic 0.5 <= xi < res - 1.5, cubic 1 <= xi < res - 2.
 """
 
@@ -18,7 +18,7 @@ import pytest
 import torch
 
 import mpmtorch  # noqa: F401  (loads the extension, registers the ops)
-from mpmtorch.stencil import margins
+from mpmtorch.ops.stencil import margins
 
 
 def _cuda_skip_reason() -> str | None:

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from mpmtorch import ControlSchedule, FixedCorotated, Grid, Particles, Simulator
-from mpmtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from mpmtorch.losses import CompositeLoss, GridMassLoss, PositionLoss, WeightedTerm
-from mpmtorch.optim import Algorithm1, ControlProblem, JointOptimizer
-from mpmtorch.shapes import disk, ring, sample_particles, sample_points
+from mpmtorch.control.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mpmtorch.control.losses import CompositeLoss, GridMassLoss, PositionLoss, WeightedTerm
+from mpmtorch.control.solvers import Algorithm1, ControlProblem, JointOptimizer
+from mpmtorch.shapes.primitives import disk, ring, sample_particles, sample_points
 
 
 def disk_to_ring(steps=60, stride=10, mode="add", n_cells=32):

@@ -1,7 +1,7 @@
 """The CUDA kernels against the CPU kernels, op by op, forward and backward, plus gradcheck and a whole rollout.
 
 The CPU kernels are the oracle here: they are deterministic and are themselves tested against the pure-torch twins
-(mpmtorch.reference). GPU scatters use float atomics, so their results are not bit-reproducible: float64 is compared
+(mpmtorch.ops.reference). GPU scatters use float atomics, so their results are not bit-reproducible: float64 is compared
 with a tight relative tolerance (1e-10 of the largest magnitude), float32 by relative L2 error.
 
 Runs wherever torch sees a CUDA device and mpmtorch._C was built with its CUDA kernels (MPMTORCH_CUDA=1, see

@@ -15,7 +15,7 @@ from mpmtorch.app import build
 from mpmtorch.app.config import ConfigError, ShapeConfig, register_configs, validate
 from mpmtorch.app.morph import run_morph
 from mpmtorch.app.simulate import run_simulate
-from mpmtorch.pointcloud_io import load_particles
+from mpmtorch.shapes.pointcloud_io import load_particles
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
 TINY = ["sim.n_cells=16", "sim.steps=20", "logging.tensorboard=false", "logging.progress=false",

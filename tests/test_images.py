@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
-from mpmtorch import images, shapes
+from mpmtorch import shapes
+from mpmtorch.shapes import images
 
 DX = 1.0 / 64.0
 PPC = 4

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from mpmtorch import metrics, render, shapes
+from mpmtorch import shapes
+from mpmtorch.pictures import metrics, render
 
 from conftest import DTYPES
 

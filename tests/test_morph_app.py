@@ -19,7 +19,7 @@ from mpmtorch.app.config import ConfigError, register_configs, validate, validat
 from mpmtorch.app.morph import run_morph
 from mpmtorch.app.outputs import RunDirectoryError
 from mpmtorch.app.simulate import run_simulate
-from mpmtorch.checkpoint import CheckpointError
+from mpmtorch.control.checkpoint import CheckpointError
 
 CONFIG_DIR = os.path.join(os.path.dirname(build.__file__), "..", "configs")
 CONFIG_DIR = os.path.abspath(CONFIG_DIR)

@@ -2,7 +2,7 @@
 conservation and exactness properties, determinism across thread counts, materials and empty inputs.
 
 Ops: p2g, g2p, p2g_mass, kirchhoff_stress, substep, each reached through the public function
-(``mpmtorch.<op>(..., backend=...)``) and directly (``torch.ops.mpmtorch.<op>`` against ``mpmtorch.reference.<op>``).
+(``mpmtorch.<op>(..., backend=...)``) and directly (``torch.ops.mpmtorch.<op>`` against ``mpmtorch.ops.reference.<op>``).
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import torch
 from torch.library import opcheck
 
 import mpmtorch
-from mpmtorch import reference
-from mpmtorch.stencil import inertia_inv_scale, width
+from mpmtorch.ops import reference
+from mpmtorch.ops.stencil import inertia_inv_scale, width
 
 from conftest import (
     DEVICES,
@@ -202,9 +202,9 @@ def test_substep_clamp_matches_reference(order, dtype):
 @pytest.mark.parametrize("order", ORDERS, ids=["quadratic", "cubic"])
 @pytest.mark.parametrize("op", ["substep", "kirchhoff_stress"])
 def test_hot_loop_functions_match_registered_autograd(op, order):
-    """mpmtorch.ops.SubstepFunction / StressFunction (the simulator's lean autograd.Functions) call the same kernels
+    """mpmtorch.ops.functions.SubstepFunction / StressFunction (the simulator's lean autograd.Functions) call the same kernels
     and backward ops as the torch.library autograd: bit-identical outputs and gradients."""
-    from mpmtorch.ops import StressFunction, SubstepFunction
+    from mpmtorch.ops.functions import StressFunction, SubstepFunction
 
     if op == "kirchhoff_stress" and order == 3:
         pytest.skip("kirchhoff_stress has no spline order")

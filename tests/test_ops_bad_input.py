@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import mpmtorch
-from mpmtorch.stencil import margins
+from mpmtorch.ops.stencil import margins
 
 from conftest import GRID_SMALL, backward_args, make_particles, schema_names
 

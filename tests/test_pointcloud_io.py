@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from mpmtorch import pointcloud_io as pio
-from mpmtorch.particles import Particles
+from mpmtorch.shapes import pointcloud_io as pio
+from mpmtorch.physics.particles import Particles
 
 from conftest import DTYPES
 

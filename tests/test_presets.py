@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from mpmtorch.app import build
 from mpmtorch.app.config import register_configs, validate
 from mpmtorch.app.morph import run_morph
-from mpmtorch.stability import StabilityWarning
+from mpmtorch.physics.stability import StabilityWarning
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
 PRESETS = ("draft", "balanced", "final")

@@ -9,7 +9,8 @@ import pytest
 import torch
 from PIL import Image
 
-from mpmtorch import animation, render, shapes
+from mpmtorch import shapes
+from mpmtorch.pictures import animation, render
 
 from conftest import DTYPES, ORDERS
 
@@ -19,7 +20,7 @@ RES = (20, 18)
 
 
 def spline(t: np.ndarray, order: int) -> np.ndarray:
-    """The B-spline kernel N(t) written out piece by piece (independent of mpmtorch.reference)."""
+    """The B-spline kernel N(t) written out piece by piece (independent of mpmtorch.ops.reference)."""
     a = np.abs(t)
     if order == 2:
         return np.where(a < 0.5, 0.75 - a ** 2, np.where(a < 1.5, 0.5 * (1.5 - a) ** 2, 0.0))

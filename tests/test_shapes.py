@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from mpmtorch import shapes
-from mpmtorch.particles import Particles
+from mpmtorch.physics.particles import Particles
 
 from conftest import DTYPES
 

@@ -286,7 +286,7 @@ def test_walls_and_grid_validation():
 
 
 def test_step_benchmark_rows():
-    from mpmtorch.bench_step import format_table, step_benchmark
+    from mpmtorch.bench.step import format_table, step_benchmark
 
     rows = step_benchmark(grids=(16,), steps=3, threads=1, repeats=1, dtype=torch.float32)
     assert [r["backend"] for r in rows] == ["compiled", "reference"]

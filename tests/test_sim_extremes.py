@@ -12,7 +12,7 @@ import torch
 
 from mpmtorch import (ControlSchedule, FixedCorotated, Fluid, Grid, NeoHookean, NonFiniteError, OutOfDomainError, Particles,
                       SimulationError, Simulator, StabilityWarning, Walls, kirchhoff_stress, lame_parameters)
-from mpmtorch.stencil import margins
+from mpmtorch.ops.stencil import margins
 
 GRID = Grid.square(16)
 f64 = torch.float64

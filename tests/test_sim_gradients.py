@@ -18,7 +18,8 @@ import torch
 from torch import nn
 
 from mpmtorch import (ControlSchedule, FixedCorotated, Fluid, Grid, NeoHookean, Particles, Simulator, Snow,
-                      TorchStress, reference)
+                      TorchStress)
+from mpmtorch.ops import reference
 
 GRID = Grid.square(16)
 N, T, DT = 80, 60, 5e-4

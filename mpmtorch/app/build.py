@@ -8,17 +8,17 @@ from typing import Optional
 import torch
 from omegaconf import OmegaConf
 
-from .. import shapes as shp
-from ..controls import ControlSchedule, neutral_control
-from ..grid import Grid, Walls
-from ..images import image_shape
-from ..losses import CompositeLoss, DeformationPenalty, GridMassLoss, PositionLoss, VelocityPenalty, WeightedTerm
-from ..materials import FixedCorotated, Fluid, NeoHookean, Snow
-from ..optim import Algorithm1, JointOptimizer
-from ..particles import Particles
-from ..pointcloud_io import load_particles
-from ..simulator import Simulator
-from ..stability import cfl_dt
+from ..shapes import primitives as shp
+from ..control.controls import ControlSchedule, neutral_control
+from ..physics.grid import Grid, Walls
+from ..shapes.images import image_shape
+from ..control.losses import CompositeLoss, DeformationPenalty, GridMassLoss, PositionLoss, VelocityPenalty, WeightedTerm
+from ..physics.materials import FixedCorotated, Fluid, NeoHookean, Snow
+from ..control.solvers import Algorithm1, JointOptimizer
+from ..physics.particles import Particles
+from ..shapes.pointcloud_io import load_particles
+from ..physics.simulator import Simulator
+from ..physics.stability import cfl_dt
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 

@@ -19,10 +19,11 @@ from dataclasses import replace
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..checkpoint import CheckpointError, config_fingerprint, load_checkpoint, save_checkpoint
-from ..optim import ControlProblem
-from ..pointcloud_io import load_particles
-from . import build, pictures
+from ..control.checkpoint import CheckpointError, config_fingerprint, load_checkpoint, save_checkpoint
+from ..control.solvers import ControlProblem
+from ..shapes.pointcloud_io import load_particles
+from . import build
+from . import pictures
 from .config import ConfigError, validate
 from .entry import hydra_main
 from .outputs import guard_run_dir, save_controls, save_state, write_json

@@ -10,9 +10,9 @@ from typing import Any
 
 import torch
 
-from ..checkpoint import atomic_torch_save
-from ..particles import Particles, State
-from ..pointcloud_io import save_particles
+from ..control.checkpoint import atomic_torch_save
+from ..physics.particles import Particles, State
+from ..shapes.pointcloud_io import save_particles
 
 # Files that mark a directory as holding a run (checkpoint_stage<k>.pt are matched by prefix).
 MARKER_FILES = ("metrics.json",)

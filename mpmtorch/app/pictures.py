@@ -8,9 +8,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .. import animation, metrics, render
-from ..grid import Grid
-from ..shapes import Shape, rasterize
+from ..pictures import animation
+from ..pictures import metrics
+from ..pictures import render
+from ..physics.grid import Grid
+from ..shapes.primitives import Shape, rasterize
 
 
 class PictureContext:

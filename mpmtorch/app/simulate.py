@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..controls import ControlSchedule
-from . import build, pictures
+from ..control.controls import ControlSchedule
+from . import build
+from . import pictures
 from .config import ConfigError, validate_common
 from .entry import hydra_main
 from .outputs import guard_run_dir, load_controls, save_state, write_json

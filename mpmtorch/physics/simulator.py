@@ -27,15 +27,15 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from . import reference
-from ._extension import require
-from .controls import ControlSchedule, apply_control
+from ..ops import reference
+from ..ops.extension import require
+from ..control.controls import ControlSchedule, apply_control
 from .grid import Grid, Walls
 from .materials import FixedCorotated, Material, Snow, clamp_singular_values_2d, lame_parameters
-from .ops import BACKENDS, StressFunction, SubstepFunction
+from ..ops.functions import BACKENDS, StressFunction, SubstepFunction
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
-from .stencil import margins
+from ..ops.stencil import margins
 
 OUT_OF_DOMAIN = ("clamp", "error")
 # The guard reports dt above dx / (c + |v|max) (CFL number 1); stable_dt's default of 0.5 leaves a safety factor.

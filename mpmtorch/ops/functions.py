@@ -27,7 +27,8 @@ from typing import Sequence
 
 import torch
 
-from . import _extension, reference
+from . import extension as _extension
+from . import reference
 from .stencil import SPLINE_ORDERS
 
 __all__ = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "BACKENDS"]

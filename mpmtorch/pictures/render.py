@@ -23,11 +23,11 @@ from typing import Optional, Sequence, Union
 import numpy as np
 import torch
 
-from .ops import p2g_mass
-from .pointcloud_io import atomic_writer
-from .reference import bspline_weights
-from .shapes import pixel_centers
-from .stencil import margins
+from ..ops.functions import p2g_mass
+from ..shapes.pointcloud_io import atomic_writer
+from ..ops.reference import bspline_weights
+from ..shapes.primitives import pixel_centers
+from ..ops.stencil import margins
 
 __all__ = [
     "DENSITY_THRESHOLDS",

@@ -27,7 +27,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from .particles import Particles
+from ..physics.particles import Particles
 
 __all__ = [
     "Shape",

@@ -22,7 +22,7 @@ def load() -> bool:
     import torch  # noqa: F401  (loads libc10 / libtorch, which _C links against)
 
     try:
-        from . import _C  # noqa: F401  (registers torch.ops.mpmtorch.*)
+        from .. import _C  # noqa: F401  (registers torch.ops.mpmtorch.*)
     except ImportError as exc:
         _error = exc
         if os.environ.get("MPMTORCH_BACKEND", "").lower() == "reference":

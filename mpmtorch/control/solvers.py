@@ -28,9 +28,9 @@ import torch
 
 from .controls import ControlSchedule
 from .losses import CompositeLoss
-from .particles import Particles, State
-from .simulator import Simulator
-from .stability import SimulationError
+from ..physics.particles import Particles, State
+from ..physics.simulator import Simulator
+from ..physics.stability import SimulationError
 
 NONFINITE_POLICIES = ("skip", "stop")
 # After a rejected (non-finite) joint iteration the controls return to the last finite point and the learning rate

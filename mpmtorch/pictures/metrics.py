@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .render import density_field
-from .shapes import Shape
+from ..shapes.primitives import Shape
 
 __all__ = ["iou", "mass_mask", "mass_iou", "ejected_fraction", "chamfer_distance", "CHAMFER_CHUNK_ELEMENTS"]
 

@@ -15,7 +15,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 import torch
 
-from .pointcloud_io import atomic_writer
+from ..shapes.pointcloud_io import atomic_writer
 from .render import as_rgb_array
 
 __all__ = ["frames_to_arrays", "write_gif", "write_mp4", "video_tensor", "mp4_available"]

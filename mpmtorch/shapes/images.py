@@ -24,7 +24,7 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from .shapes import MaskShape, Size
+from .primitives import MaskShape, Size
 
 __all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "read_image", "image_mask", "mask_from_image", "image_shape"]
 

@@ -28,10 +28,10 @@ from typing import Optional, Sequence
 
 import torch
 
-from .grid import Grid
-from .materials import FixedCorotated
-from .particles import Particles
-from .simulator import Simulator
+from ..physics.grid import Grid
+from ..physics.materials import FixedCorotated
+from ..physics.particles import Particles
+from ..physics.simulator import Simulator
 
 DISK_RADIUS = 0.15
 PARTICLES_PER_CELL = 4

@@ -18,9 +18,9 @@ from typing import Optional, Sequence
 
 import torch
 
-from .grid import Grid
-from .ops import p2g_mass
-from .particles import State
+from ..physics.grid import Grid
+from ..ops.functions import p2g_mass
+from ..physics.particles import State
 
 # Target nodes with less mass than this fraction of the largest target node mass count as empty (penalty grid).
 EMPTY_TARGET_FRACTION = 1e-8

@@ -43,9 +43,9 @@ from typing import Callable, Sequence
 
 import torch
 
-from . import _extension
-from . import ops as _ops
-from .ops import BACKENDS
+from ..ops import extension as _extension
+from ..ops import functions as _ops
+from ..ops.functions import BACKENDS
 
 __all__ = ["BENCHMARKS", "Case", "Scene", "make_scene", "register", "run", "main"]
 

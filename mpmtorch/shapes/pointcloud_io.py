@@ -37,7 +37,7 @@ from typing import NamedTuple, Optional, Union
 import numpy as np
 import torch
 
-from .particles import Particles
+from ..physics.particles import Particles
 
 __all__ = ["atomic_writer", "FORMAT_NAME", "FORMAT_VERSION", "LoadedParticles", "save_particles", "load_particles",
            "export_ply", "export_csv"]

@@ -1,0 +1,1 @@
+"""Benchmarks: op benchmark (``python -m mpmtorch.bench``), step benchmark (``python -m mpmtorch.bench.step``)."""

@@ -1,0 +1,1 @@
+"""Pictures: mass and point renderings, animations, shape metrics."""
