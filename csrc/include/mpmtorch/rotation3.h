@@ -1,0 +1,361 @@
+// 3D closest rotation (polar decomposition F = R S with det R = +1), its VJP, and the 3D Kirchhoff stress
+// tau = P F^T of the built-in materials beside its VJP. Device math only: no torch headers.
+//
+// Polar decomposition through a rotation-signed SVD F = U Sigma V^T (det U = det V = +1):
+//   1. cyclic Jacobi on the symmetric F^T F gives V and sigma_i^2, sorted descending, det V forced to +1;
+//   2. B = F V is orthogonalized by Gram-Schmidt, u3 = u1 x u2 (so det U = +1) and sigma_i = u_i . (F v_i).
+// Then R = U V^T and S = R^T F = V diag(sigma) V^T. sigma_1 >= sigma_2 >= |sigma_3| >= 0 except the sign of sigma_3,
+// which is the sign of det F: an inverted F (det F < 0) gets its smallest singular value negated (Irving et al. 2004,
+// Stomakhin et al. 2012), so R stays a rotation. For det F < 0, R is the rotation closest to F in the Frobenius norm
+// and S is symmetric but indefinite (one negative eigenvalue); R is not the orthogonal polar factor of F (that one has
+// det -1). Rank-deficient F: a missing u2 is any unit vector orthogonal to u1, F = 0 gives R = I.
+// Accuracy: F^T F squares the condition number, so R loses about kappa(F)^2 ulps in directions of tiny sigma.
+//
+// Derivative (Stomakhin et al. 2012 technical note; ChainQueen, Hu et al. 2018b): with Omega = R^T dR skew and
+// S symmetric, the skew part of R^T dF = Omega S + dS is (Omega S + S Omega) / 2, and for Omega = [w]_x
+//     Omega S + S Omega = [ (tr(S) I - S) w ]_x,
+// so  K w = axial(R^T dF - dF^T R),  K = tr(S) I - S = V diag(s2 + s3, s1 + s3, s1 + s2) V^T,  dR = R [w]_x.
+// Its denominators are sums sigma_j + sigma_k, not the differences sigma_i - sigma_j of a naive SVD backward, so the
+// derivative is finite and exact where singular values repeat (F = I: K = 2 I). K is singular only where R itself
+// is not differentiable: sigma_2 + sigma_3 = 0 (an inverted F with |sigma_3| = sigma_2, or rank(F) <= 1). There the
+// eigen-directions of K with |sigma_j + sigma_k| <= rotation3_singular_eps are dropped (a pseudo-inverse): R is
+// treated as locally constant along them, like the 2D closed form at its singular set.
+// VJP: for G = dL/dR, let A = R^T G and g = (A21 - A12, A02 - A20, A10 - A01) (so <G, R [w]_x> = g . w);
+// then y = K^+ g and dL/dF = R [y]_x.
+//
+// Materials (ids as material.h): 0 fixed-corotated P = 2 mu (F - R) + lam (J - 1) cof(F); 1 neo-Hookean
+// tau = mu (F F^T - I) + lam log(J) I, undefined for J <= 0 (returns false, tau = 0); 2 fluid tau = k J (J - 1) I,
+// k = lam + mu. cof(F) = J F^-T is written out, so J -> 0 stays finite.
+#pragma once
+
+#include "mpmtorch/common.h"
+
+namespace mpmtorch {
+
+// Below this |sigma_j + sigma_k| the rotation's derivative along that axis is dropped (same values as the 2D
+// rotation_singular_eps of material.h, where the 2D analogue of sigma_1 + sigma_2 is r = |(F00 + F11, F10 - F01)|).
+template <typename T>
+MPM_HOST_DEVICE T rotation3_singular_eps() {
+  return sizeof(T) == 4 ? T(1e-6) : T(1e-12);
+}
+
+// Cyclic Jacobi converges quadratically; 3x3 in double reaches round-off in about 5 sweeps.
+constexpr int kJacobiMaxSweeps = 20;
+
+MPM_HOST_DEVICE float rot3_abs(float a) { return fabsf(a); }
+MPM_HOST_DEVICE double rot3_abs(double a) { return fabs(a); }
+
+template <typename T>
+MPM_HOST_DEVICE T rot3_machine_eps() {
+  return sizeof(T) == 4 ? T(1.1920929e-7) : T(2.220446049250313e-16);
+}
+
+template <typename T>
+MPM_HOST_DEVICE T det_3d(const Mat<T, 3>& F) {
+  return F.m[0][0] * (F.m[1][1] * F.m[2][2] - F.m[1][2] * F.m[2][1]) -
+         F.m[0][1] * (F.m[1][0] * F.m[2][2] - F.m[1][2] * F.m[2][0]) +
+         F.m[0][2] * (F.m[1][0] * F.m[2][1] - F.m[1][1] * F.m[2][0]);
+}
+
+// Gamma(A, B)_ij = eps_imn eps_jpq A_mp B_nq: cof(F) = Gamma(F, F) / 2, d cof(F) = Gamma(F, dF), and, Gamma being
+// symmetric in this sense, the adjoint of dF -> Gamma(F, dF) is H -> Gamma(H, F).
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> cross_cofactor_3d(const Mat<T, 3>& A, const Mat<T, 3>& B) {
+  Mat<T, 3> r;
+  for (int i = 0; i < 3; ++i) {
+    const int i1 = (i + 1) % 3, i2 = (i + 2) % 3;
+    for (int j = 0; j < 3; ++j) {
+      const int j1 = (j + 1) % 3, j2 = (j + 2) % 3;
+      r.m[i][j] = A.m[i1][j1] * B.m[i2][j2] - A.m[i1][j2] * B.m[i2][j1] - A.m[i2][j1] * B.m[i1][j2] +
+                  A.m[i2][j2] * B.m[i1][j1];
+    }
+  }
+  return r;
+}
+
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> cofactor_3d(const Mat<T, 3>& F) {
+  Mat<T, 3> r;
+  for (int i = 0; i < 3; ++i) {
+    const int i1 = (i + 1) % 3, i2 = (i + 2) % 3;
+    for (int j = 0; j < 3; ++j) {
+      const int j1 = (j + 1) % 3, j2 = (j + 2) % 3;
+      r.m[i][j] = F.m[i1][j1] * F.m[i2][j2] - F.m[i1][j2] * F.m[i2][j1];
+    }
+  }
+  return r;
+}
+
+// [w]_x, the skew matrix with [w]_x v = w x v.
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> skew_3d(const Vec<T, 3>& w) {
+  Mat<T, 3> r = Mat<T, 3>::zero();
+  r.m[0][1] = -w[2];
+  r.m[0][2] = w[1];
+  r.m[1][0] = w[2];
+  r.m[1][2] = -w[0];
+  r.m[2][0] = -w[1];
+  r.m[2][1] = w[0];
+  return r;
+}
+
+// Eigen-decomposition of a symmetric A = V diag(lambda) V^T by cyclic Jacobi rotations; lambda unsorted.
+template <typename T>
+MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<T, 3>& V) {
+  Mat<T, 3> A = A_in;
+  V = Mat<T, 3>::identity();
+  const T eps = rot3_machine_eps<T>();
+  for (int sweep = 0; sweep < kJacobiMaxSweeps; ++sweep) {
+    const T off = A.m[0][1] * A.m[0][1] + A.m[0][2] * A.m[0][2] + A.m[1][2] * A.m[1][2];
+    const T diag = A.m[0][0] * A.m[0][0] + A.m[1][1] * A.m[1][1] + A.m[2][2] * A.m[2][2];
+    if (!(off > eps * eps * diag)) break;  // also stops on off == 0 and on NaN
+    for (int k = 0; k < 3; ++k) {
+      const int p = k == 2 ? 1 : 0;
+      const int q = k == 0 ? 1 : 2;
+      const T apq = A.m[p][q];
+      if (apq == T(0)) continue;
+      // Numerical Recipes' rotation: t = tan(phi) is the smaller root of t^2 + 2 theta t - 1 = 0.
+      const T theta = (A.m[q][q] - A.m[p][p]) / (T(2) * apq);
+      const T at = rot3_abs(theta);
+      T t = at > T(1) / eps ? T(0.5) / theta : T(1) / (at + mpm_sqrt(at * at + T(1)));
+      if (at <= T(1) / eps && theta < T(0)) t = -t;
+      const T c = T(1) / mpm_sqrt(t * t + T(1));
+      const T s = t * c;
+      Mat<T, 3> J = Mat<T, 3>::identity();
+      J.m[p][p] = c;
+      J.m[q][q] = c;
+      J.m[p][q] = s;
+      J.m[q][p] = -s;
+      A = matmul_tn(J, matmul(A, J));
+      A.m[p][q] = T(0);
+      A.m[q][p] = T(0);
+      V = matmul(V, J);
+    }
+  }
+  for (int i = 0; i < 3; ++i) lambda[i] = A.m[i][i];
+}
+
+// Rotation-signed SVD F = U diag(sigma) V^T with det U = det V = +1, sigma_1 >= sigma_2 >= |sigma_3|,
+// sign(sigma_3) = sign(det F). See the file comment.
+template <typename T>
+MPM_HOST_DEVICE void signed_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& U, T sigma[3], Mat<T, 3>& V) {
+  T lambda[3];
+  Mat<T, 3> V0;
+  symmetric_eigen_3d(matmul_tn(F, F), lambda, V0);
+  int order[3] = {0, 1, 2};
+  for (int a = 0; a < 2; ++a)
+    for (int b = 0; b < 2 - a; ++b)
+      if (lambda[order[b]] < lambda[order[b + 1]]) {
+        const int tmp = order[b];
+        order[b] = order[b + 1];
+        order[b + 1] = tmp;
+      }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) V.m[i][j] = V0.m[i][order[j]];
+  if (det_3d(V) < T(0))
+    for (int i = 0; i < 3; ++i) V.m[i][2] = -V.m[i][2];
+  const Mat<T, 3> B = matmul(F, V);
+  // Columns of B, orthonormalized. A tiny column is replaced so that U stays a rotation (rank-deficient F).
+  T scale = T(0);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) scale = rot3_abs(B.m[i][j]) > scale ? rot3_abs(B.m[i][j]) : scale;
+  const T tiny = scale * T(64) * rot3_machine_eps<T>();
+  Vec<T, 3> u1, u2, u3;
+  T n1 = mpm_sqrt(B.m[0][0] * B.m[0][0] + B.m[1][0] * B.m[1][0] + B.m[2][0] * B.m[2][0]);
+  if (n1 > tiny && n1 > T(0)) {
+    for (int i = 0; i < 3; ++i) u1[i] = B.m[i][0] / n1;
+  } else {
+    U = Mat<T, 3>::identity();  // F = 0 (to round-off): R = V V^T = I
+    for (int i = 0; i < 3; ++i) sigma[i] = T(0);
+    V = Mat<T, 3>::identity();
+    return;
+  }
+  T d = u1[0] * B.m[0][1] + u1[1] * B.m[1][1] + u1[2] * B.m[2][1];
+  for (int i = 0; i < 3; ++i) u2[i] = B.m[i][1] - d * u1[i];
+  T n2 = mpm_sqrt(u2[0] * u2[0] + u2[1] * u2[1] + u2[2] * u2[2]);
+  if (!(n2 > tiny)) {
+    // Any unit vector orthogonal to u1: cross u1 with the axis it is least aligned with.
+    int k = 0;
+    for (int i = 1; i < 3; ++i)
+      if (rot3_abs(u1[i]) < rot3_abs(u1[k])) k = i;
+    Vec<T, 3> e = Vec<T, 3>::zero();
+    e[k] = T(1);
+    u2[0] = u1[1] * e[2] - u1[2] * e[1];
+    u2[1] = u1[2] * e[0] - u1[0] * e[2];
+    u2[2] = u1[0] * e[1] - u1[1] * e[0];
+    n2 = mpm_sqrt(u2[0] * u2[0] + u2[1] * u2[1] + u2[2] * u2[2]);
+  }
+  for (int i = 0; i < 3; ++i) u2[i] /= n2;
+  u3[0] = u1[1] * u2[2] - u1[2] * u2[1];
+  u3[1] = u1[2] * u2[0] - u1[0] * u2[2];
+  u3[2] = u1[0] * u2[1] - u1[1] * u2[0];
+  for (int i = 0; i < 3; ++i) {
+    U.m[i][0] = u1[i];
+    U.m[i][1] = u2[i];
+    U.m[i][2] = u3[i];
+  }
+  for (int j = 0; j < 3; ++j) {
+    T s = T(0);
+    for (int i = 0; i < 3; ++i) s += U.m[i][j] * B.m[i][j];
+    sigma[j] = s;
+  }
+}
+
+// y = V diag(1 / (sigma_j + sigma_k)) V^T g = K^+ g, K = tr(S) I - S, dropping the singular directions.
+template <typename T>
+MPM_HOST_DEVICE Vec<T, 3> solve_rotation_system_3d(const Mat<T, 3>& V, const T sigma[3], const Vec<T, 3>& g) {
+  Vec<T, 3> gv = matvec_t(V, g);
+  const T eps = rotation3_singular_eps<T>();
+  for (int i = 0; i < 3; ++i) {
+    const T k = sigma[(i + 1) % 3] + sigma[(i + 2) % 3];
+    gv[i] = k > eps ? gv[i] / k : T(0);
+  }
+  return matvec(V, gv);
+}
+
+// Closest rotation R = U V^T of F; also returns V and the signed sigma (S = V diag(sigma) V^T) for the VJP.
+// The SVD's R is then refined by kPolarRefineSteps Newton steps on skew(R^T F) = 0 (R <- R cay(K^+ axial)),
+// which recovers the accuracy F^T F loses for ill-conditioned F (float32 with sigma ratios of 1e5 and more).
+constexpr int kPolarRefineSteps = 2;
+
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F, Mat<T, 3>& V, T sigma[3]) {
+  Mat<T, 3> U;
+  signed_svd_3d(F, U, sigma, V);
+  Mat<T, 3> R = matmul_nt(U, V);
+  for (int it = 0; it < kPolarRefineSteps; ++it) {
+    const Mat<T, 3> Sp = matmul_tn(R, F);
+    Vec<T, 3> h;
+    h[0] = Sp.m[2][1] - Sp.m[1][2];
+    h[1] = Sp.m[0][2] - Sp.m[2][0];
+    h[2] = Sp.m[1][0] - Sp.m[0][1];
+    Vec<T, 3> w = solve_rotation_system_3d(V, sigma, h);
+    for (int i = 0; i < 3; ++i) w[i] *= T(0.5);
+    // Cayley map of [w]_x: an exact rotation of angle 2 atan|w|, no trigonometry.
+    const Mat<T, 3> W = skew_3d(w);
+    const Mat<T, 3> W2 = matmul(W, W);
+    const T c = T(2) / (T(1) + w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    Mat<T, 3> Q = Mat<T, 3>::identity();
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) Q.m[i][j] += c * (W.m[i][j] + W2.m[i][j]);
+    R = matmul(R, Q);
+  }
+  // Rayleigh quotients of the refined S = R^T F on V: the diagonal of K the VJP uses.
+  const Mat<T, 3> S = matmul_tn(R, F);
+  for (int i = 0; i < 3; ++i) {
+    const Vec<T, 3> v = {{V.m[0][i], V.m[1][i], V.m[2][i]}};
+    const Vec<T, 3> Sv = matvec(S, v);
+    sigma[i] = v[0] * Sv[0] + v[1] * Sv[1] + v[2] * Sv[2];
+  }
+  return R;
+}
+
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F) {
+  Mat<T, 3> V;
+  T sigma[3];
+  return closest_rotation_3d(F, V, sigma);
+}
+
+// VJP of R(F): G = dL/dR -> dL/dF = R [K^+ g]_x (file comment). R, V, sigma from closest_rotation_3d.
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d_vjp(const Mat<T, 3>& R, const Mat<T, 3>& V, const T sigma[3],
+                                                  const Mat<T, 3>& G) {
+  const Mat<T, 3> A = matmul_tn(R, G);
+  Vec<T, 3> g;
+  g[0] = A.m[2][1] - A.m[1][2];
+  g[1] = A.m[0][2] - A.m[2][0];
+  g[2] = A.m[1][0] - A.m[0][1];
+  return matmul(R, skew_3d(solve_rotation_system_3d(V, sigma, g)));
+}
+
+// Returns false where the material is undefined (neo-Hookean with J <= 0); tau is then left as zero.
+template <typename T>
+MPM_HOST_DEVICE bool kirchhoff_stress_3d(int32_t material, const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& tau) {
+  const T J = det_3d(F);
+  tau = Mat<T, 3>::zero();
+  if (material == 0) {  // fixed-corotated
+    const Mat<T, 3> R = closest_rotation_3d(F);
+    const Mat<T, 3> cof = cofactor_3d(F);
+    Mat<T, 3> P;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R.m[i][j]) + lam * (J - T(1)) * cof.m[i][j];
+    tau = matmul_nt(P, F);
+    return true;
+  }
+  if (material == 1) {  // neo-Hookean
+    if (!(J > T(0))) return false;
+    const Mat<T, 3> FFt = matmul_nt(F, F);
+    const T logJ = mpm_log(J);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j)
+        tau.m[i][j] = mu * (FFt.m[i][j] - (i == j ? T(1) : T(0))) + (i == j ? lam * logJ : T(0));
+    return true;
+  }
+  if (material == 2) {  // weakly compressible fluid
+    const T p = (lam + mu) * J * (J - T(1));
+    for (int i = 0; i < 3; ++i) tau.m[i][i] = p;
+    return true;
+  }
+  return false;
+}
+
+// VJP: given G = dL/dtau, dL/dF, dL/dmu, dL/dlam (zero where the material is undefined).
+template <typename T>
+MPM_HOST_DEVICE void kirchhoff_stress_3d_vjp(int32_t material, const Mat<T, 3>& F, T mu, T lam,
+                                             const Mat<T, 3>& G, Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+  grad_F = Mat<T, 3>::zero();
+  grad_mu = T(0);
+  grad_lam = T(0);
+  const T J = det_3d(F);
+  const Mat<T, 3> cof = cofactor_3d(F);
+  const T trG = G.m[0][0] + G.m[1][1] + G.m[2][2];
+  if (material == 0) {
+    Mat<T, 3> V;
+    T sigma[3];
+    const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
+    Mat<T, 3> P, FmR;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        FmR.m[i][j] = T(2) * (F.m[i][j] - R.m[i][j]);
+        P.m[i][j] = mu * FmR.m[i][j] + lam * (J - T(1)) * cof.m[i][j];
+      }
+    // tau = P F^T:  dL/dP = G F,  dL/dF (from F^T) = G^T P.
+    const Mat<T, 3> GP = matmul(G, F);
+    grad_F = matmul_tn(G, P);
+    const T gP_cof = frobenius_dot(GP, cof);
+    const Mat<T, 3> dcof = cross_cofactor_3d(GP, F);
+    const Mat<T, 3> dR = closest_rotation_3d_vjp(R, V, sigma, GP);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j)
+        grad_F.m[i][j] += T(2) * mu * (GP.m[i][j] - dR.m[i][j]) +
+                          lam * (gP_cof * cof.m[i][j] + (J - T(1)) * dcof.m[i][j]);
+    grad_mu = frobenius_dot(GP, FmR);
+    grad_lam = (J - T(1)) * gP_cof;
+    return;
+  }
+  if (material == 1) {
+    if (!(J > T(0))) return;
+    // dL/dF = mu (G + G^T) F + lam tr(G) F^-T, F^-T = cof / J.
+    Mat<T, 3> Gs;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) Gs.m[i][j] = G.m[i][j] + G.m[j][i];
+    const Mat<T, 3> GsF = matmul(Gs, F);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) grad_F.m[i][j] = mu * GsF.m[i][j] + lam * trG * cof.m[i][j] / J;
+    grad_mu = frobenius_dot(G, matmul_nt(F, F)) - trG;
+    grad_lam = trG * mpm_log(J);
+    return;
+  }
+  if (material == 2) {
+    const T k = lam + mu;
+    const T gJ = trG * k * (T(2) * J - T(1));
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) grad_F.m[i][j] = gJ * cof.m[i][j];
+    grad_mu = trG * J * (J - T(1));
+    grad_lam = grad_mu;
+    return;
+  }
+}
+
+}  // namespace mpmtorch

@@ -1,0 +1,126 @@
+"""csrc/include/mpmtorch/rotation3.h, compiled standalone by the system C++ compiler (tests/cpp/test_rotation3.cpp)
+and compared with its torch twin mpmtorch.ops.rotation: R, the VJP of R, the 3D Kirchhoff stress and its VJP.
+
+The header's SVD (Jacobi on F^T F + Gram-Schmidt) and the twin's (LAPACK) are computed independently, so agreement
+checks the header's forward; the twin's backward is checked by gradcheck in test_rotation.py.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+from mpmtorch.ops import rotation as rot
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCE = ROOT / "tests" / "cpp" / "test_rotation3.cpp"
+CXX = os.environ.get("CXX", "g++")
+F64 = torch.float64
+TOL = {64: 1e-10, 32: 2e-4}
+
+pytestmark = pytest.mark.skipif(shutil.which(CXX) is None, reason=f"no C++ compiler {CXX!r} on this machine")
+
+
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory):
+    exe = tmp_path_factory.mktemp("rotation3") / "test_rotation3"
+    cmd = [CXX, "-std=c++17", "-O1", "-Wall", "-Wextra", "-Werror", "-I", str(ROOT / "csrc" / "include"),
+           str(SOURCE), "-o", str(exe)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, f"compiling {SOURCE.name} failed:\n{done.stderr}"
+    return exe
+
+
+def run(driver, dtype_bits: int, F: torch.Tensor, G: torch.Tensor, mu: torch.Tensor, lam: torch.Tensor,
+        material: torch.Tensor) -> dict[str, torch.Tensor]:
+    lines = []
+    for k in range(F.shape[0]):
+        vals = [f"{v:.17g}" for v in torch.cat([F[k].reshape(-1), G[k].reshape(-1)]).tolist()]
+        lines.append(f"{dtype_bits} {int(material[k])} {float(mu[k]):.17g} {float(lam[k]):.17g} " + " ".join(vals))
+    done = subprocess.run([str(driver)], input="\n".join(lines) + "\n", capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    out = torch.tensor([[float(v) for v in line.split()] for line in done.stdout.strip().splitlines()], dtype=F64)
+    assert out.shape == (F.shape[0], 39)
+    return {"R": out[:, 0:9].reshape(-1, 3, 3), "grad_F_rotation": out[:, 9:18].reshape(-1, 3, 3),
+            "tau": out[:, 18:27].reshape(-1, 3, 3), "grad_F": out[:, 27:36].reshape(-1, 3, 3),
+            "grad_mu": out[:, 36], "grad_lam": out[:, 37], "ok": out[:, 38]}
+
+
+def cases() -> torch.Tensor:
+    from test_rotation import CASES_3D, random_F, with_singular_values  # noqa: E402  (same folder)
+
+    parts = [CASES_3D[k]() for k in sorted(CASES_3D)]
+    parts += [random_F(8, 40, scale=0.8), random_F(8, 41, scale=0.8, sign=-1),
+              with_singular_values((3.0, 0.2, 0.05), 3, 42), with_singular_values((1e3, 1.0, 1e-2), 2, 43),
+              torch.diag(torch.tensor([2.0, -1.0, -1.0], dtype=F64))[None]]
+    return torch.cat(parts)
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    scale = max(float(b.abs().max()), 1e-30)
+    return float((a - b).abs().max()) / scale
+
+
+@pytest.mark.parametrize("bits", [64, 32])
+def test_header_rotation_and_stress_match_torch_twin(driver, bits):
+    F = cases()
+    n = F.shape[0]
+    gen = torch.Generator().manual_seed(0)
+    G = torch.randn(n, 3, 3, generator=gen, dtype=F64)
+    mu = 0.5 + torch.rand(n, generator=gen, dtype=F64)
+    lam = 0.5 + torch.rand(n, generator=gen, dtype=F64)
+    if bits == 32:  # compare at the inputs the header actually sees
+        F, G, mu, lam = (t.float().double() for t in (F, G, mu, lam))
+    J = torch.linalg.det(F)
+    for mid in (0, 1, 2):
+        material = torch.full((n,), mid, dtype=torch.int32)
+        if mid == 1:
+            material = torch.where(J > 0, material, torch.zeros_like(material))
+        got = run(driver, bits, F, G, mu, lam, material)
+        U, sigma, V = rot.signed_svd_3d(F)
+        R = U @ V.transpose(1, 2)
+        assert rel(got["R"], R) < TOL[bits], f"R differs by {rel(got['R'], R):.2e}"
+        gR = rot.closest_rotation_3d_vjp(R, sigma, V, G)
+        assert rel(got["grad_F_rotation"], gR) < TOL[bits] * 10
+        Fr = F.clone().requires_grad_(True)
+        mur, lamr = mu.clone().requires_grad_(True), lam.clone().requires_grad_(True)
+        tau = rot.kirchhoff_stress_3d(Fr, mur, lamr, material)
+        gF, gmu, glam = torch.autograd.grad((tau * G).sum(), (Fr, mur, lamr))
+        # In float32 the stress of F with condition number 1e5 is itself ill-conditioned (J and cof(F) cancel to
+        # ~1e-2 relative), whatever the rotation does: compare the stress only where kappa(F) < 1e4 there.
+        kappa = torch.linalg.svdvals(F)
+        keep = (kappa[:, 0] < 1e4 * kappa[:, 2]) if bits == 32 else torch.ones(n, dtype=torch.bool)
+        assert rel(got["tau"][keep], tau.detach()[keep]) < TOL[bits], f"material {mid}: tau differs"
+        err = rel(got["grad_F"][keep], gF[keep])
+        assert err < TOL[bits] * 10, f"material {mid}: grad_F differs by {err:.2e}"
+        assert rel(got["grad_mu"][keep], gmu[keep]) < TOL[bits] * 10
+        assert rel(got["grad_lam"][keep], glam[keep]) < TOL[bits] * 10
+        assert bool((got["ok"] == 1).all())
+
+
+def test_header_degenerate_inputs(driver):
+    F = torch.stack([torch.zeros(3, 3, dtype=F64), torch.eye(3, dtype=F64),
+                     torch.outer(torch.tensor([1.0, 2.0, 3.0], dtype=F64), torch.tensor([0.5, -1.0, 2.0], dtype=F64)),
+                     torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64)),
+                     torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=F64))])
+    n = F.shape[0]
+    G = torch.randn(n, 3, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
+    ones = torch.ones(n, dtype=F64)
+    for bits in (64, 32):
+        got = run(driver, bits, F, G, ones, ones, torch.zeros(n, dtype=torch.int32))
+        for key in ("R", "grad_F_rotation", "tau", "grad_F"):
+            assert torch.isfinite(got[key]).all(), key
+        R = got["R"]
+        eye = torch.eye(3, dtype=F64).expand_as(R)
+        assert float((R.transpose(1, 2) @ R - eye).abs().max()) < TOL[bits]
+        assert float((torch.linalg.det(R) - 1).abs().max()) < TOL[bits]
+        torch.testing.assert_close(R[0], torch.eye(3, dtype=F64))  # F = 0 -> R = I
+        torch.testing.assert_close(got["grad_F_rotation"][1], 0.5 * (G[1] - G[1].T), rtol=0, atol=10 * TOL[bits])
+    # A neo-Hookean particle with J <= 0 is reported (ok = 0), its stress and gradients zero.
+    got = run(driver, 64, F[3:4], G[3:4], ones[:1], ones[:1], torch.ones(1, dtype=torch.int32))
+    assert int(got["ok"][0]) == 0 and float(got["tau"].abs().max()) == 0.0 and float(got["grad_F"].abs().max()) == 0
