@@ -8,18 +8,24 @@ key                      shape, dtype                  meaning
 ======================  ============================  =====================================================
 ``mpmtorch_format``      [] unicode, "particles"       marks the file as ours; any other file is refused
 ``version``              [] int64, 1                   format version (``FORMAT_VERSION``); newer is refused
-``x``, ``v``             [N, 2] float                  positions (world units), velocities (units/s)
-``F``, ``C``             [N, 2, 2] float               deformation gradient, APIC affine velocity (1/s)
-``mass``, ``vol``        [N] float                     mass, volume (area)
+``x``, ``v``             [N, D] float                  positions (world units), velocities (units/s)
+``F``, ``C``             [N, D, D] float               deformation gradient, APIC affine velocity (1/s)
+``mass``, ``vol``        [N] float                     mass, volume (area in 2D)
 ``E``, ``nu``            [N] float                     Young's modulus (Pa), Poisson ratio
 ``material``             [N] int64                     index into the scene's material list
 ``Jp``                   [N] float, optional           plastic volume ratio
 ======================  ============================  =====================================================
 
-All float arrays share one dtype, float32 or float64, and come back in it, bit for bit. ``Particles`` fields that
+D is 2 or 3, the same for every array of a file (read from ``x``, or from ``F`` where ``x`` is misshapen). All
+float arrays share one dtype, float32 or float64, and come back in it, bit for bit. ``Particles`` fields that
 are None (v, F, C) are written as their defaults (zero, identity, zero). Writes are atomic: the file is written to a
 temporary file in the same folder, flushed to disk, then renamed over ``path`` (``os.replace``), so a reader never
 sees half a file and a crash leaves the old file intact.
+
+Text round trips: :func:`export_csv` / :func:`import_csv` and :func:`export_ply` / :func:`read_ply` write enough
+digits (9 for float32, 17 for float64) that reading back gives the same bits. :func:`load_point_cloud` reads
+positions [N, D] from any of these files (npz, PLY ascii or binary, CSV, whitespace ``.xyz`` text, ``.npy``): the
+point clouds that become target shapes or bodies.
 
 Loading validates everything (marker, version, keys, dtypes, shapes) and turns every failure (not a zip, truncated,
 corrupt member, pickled object array, missing key, unknown key, wrong shape) into a ValueError naming the file.
@@ -40,15 +46,23 @@ import torch
 from ..physics.particles import Particles
 
 __all__ = ["atomic_writer", "FORMAT_NAME", "FORMAT_VERSION", "LoadedParticles", "save_particles", "load_particles",
-           "export_ply", "export_csv"]
+           "export_ply", "export_csv", "import_csv", "read_ply", "load_point_cloud", "float_fields"]
 
 FORMAT_KEY = "mpmtorch_format"
 FORMAT_NAME = "particles"
 VERSION_KEY = "version"
 FORMAT_VERSION = 1
 D = 2
-# name -> trailing shape after N; every one of these is required, Jp is optional.
-FLOAT_FIELDS = {"x": (D,), "v": (D,), "F": (D, D), "C": (D, D), "mass": (), "vol": (), "E": (), "nu": ()}
+DIMENSIONS = (2, 3)
+
+
+def float_fields(dim: int) -> dict[str, tuple]:
+    """name -> trailing shape after N of the required float arrays of a ``dim``-dimensional particle set."""
+    return {"x": (dim,), "v": (dim,), "F": (dim, dim), "C": (dim, dim), "mass": (), "vol": (), "E": (), "nu": ()}
+
+
+# name -> trailing shape after N (2D); every one of these is required, Jp is optional.
+FLOAT_FIELDS = float_fields(D)
 OPTIONAL_FLOAT_FIELDS = {"Jp": ()}
 INT_FIELDS = {"material": ()}
 FLOAT_DTYPES = (np.float32, np.float64)
@@ -59,6 +73,9 @@ PathLike = Union[str, os.PathLike]
 # What numpy and zipfile raise on files that are not well-formed archives of plain arrays.
 _READ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError,
                 RuntimeError)
+
+
+AXES = ("x", "y", "z")
 
 
 class LoadedParticles(NamedTuple):
@@ -108,11 +125,14 @@ def _arrays(particles: Particles, Jp: Optional[torch.Tensor]) -> dict[str, np.nd
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"{op}: x must be float32 or float64, got {dtype}")
     n = particles.n
+    if particles.x.dim() != 2 or particles.x.shape[1] not in DIMENSIONS:
+        raise ValueError(f"{op}: x must have shape [N, 2] or [N, 3], got {list(particles.x.shape)}")
+    floats = float_fields(particles.x.shape[1])
     out = {}
     for key, t in tensors.items():
         if not isinstance(t, torch.Tensor):
             raise TypeError(f"{op}: {key} must be a torch.Tensor, got {type(t).__name__}")
-        trailing = INT_FIELDS.get(key, FLOAT_FIELDS.get(key, OPTIONAL_FLOAT_FIELDS.get(key)))
+        trailing = INT_FIELDS.get(key, floats.get(key, OPTIONAL_FLOAT_FIELDS.get(key)))
         if tuple(t.shape) != (n, *trailing):
             raise ValueError(f"{op}: {key} must have shape {[n, *trailing]}, got {list(t.shape)}")
         want = torch.int64 if key in INT_FIELDS else dtype
@@ -199,10 +219,17 @@ def _validate(name: str, arrays: dict[str, np.ndarray], device) -> LoadedParticl
     x = arrays["x"]
     if x.dtype not in FLOAT_DTYPES:
         raise _refuse(name, f"x must be float32 or float64, got {x.dtype}")
-    if x.ndim != 2 or x.shape[1] != D:
-        raise _refuse(name, f"x must have shape [N, {D}], got {list(x.shape)}")
+    # The dimension is x's; where x is misshapen, F's (so the message names the array that is wrong).
+    F = arrays["F"]
+    dim_x = x.shape[1] if x.ndim == 2 else None
+    dim_F = F.shape[1] if F.ndim == 3 and F.shape[1] == F.shape[2] else None
+    dim = dim_x if dim_x in DIMENSIONS and dim_F in (None, dim_x) else dim_F
+    if dim not in DIMENSIONS:
+        raise _refuse(name, f"x must have shape [N, 2] or [N, 3], got {list(x.shape)}")
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise _refuse(name, f"x must have shape [N, {dim}] (like F), got {list(x.shape)}")
     n = x.shape[0]
-    fields = {**FLOAT_FIELDS, **OPTIONAL_FLOAT_FIELDS, **INT_FIELDS}
+    fields = {**float_fields(dim), **OPTIONAL_FLOAT_FIELDS, **INT_FIELDS}
     tensors = {}
     for key, trailing in fields.items():
         if key not in arrays:
@@ -222,10 +249,13 @@ def _validate(name: str, arrays: dict[str, np.ndarray], device) -> LoadedParticl
 def _table(particles: Particles, Jp: Optional[torch.Tensor]) -> tuple[list[str], np.ndarray, np.dtype]:
     a = _arrays(particles, Jp)
     n = particles.n
-    cols = {"x": a["x"][:, 0], "y": a["x"][:, 1], "vx": a["v"][:, 0], "vy": a["v"][:, 1],
-            "F00": a["F"][:, 0, 0], "F01": a["F"][:, 0, 1], "F10": a["F"][:, 1, 0], "F11": a["F"][:, 1, 1],
-            "C00": a["C"][:, 0, 0], "C01": a["C"][:, 0, 1], "C10": a["C"][:, 1, 0], "C11": a["C"][:, 1, 1],
-            "mass": a["mass"], "vol": a["vol"], "E": a["E"], "nu": a["nu"]}
+    dim = a["x"].shape[1]
+    axes = AXES[:dim]
+    cols = {ax: a["x"][:, i] for i, ax in enumerate(axes)}
+    cols.update({"v" + ax: a["v"][:, i] for i, ax in enumerate(axes)})
+    for key in ("F", "C"):
+        cols.update({f"{key}{i}{j}": a[key][:, i, j] for i in range(dim) for j in range(dim)})
+    cols.update({"mass": a["mass"], "vol": a["vol"], "E": a["E"], "nu": a["nu"]})
     if "Jp" in a:
         cols["Jp"] = a["Jp"]
     table = np.stack(list(cols.values()), axis=1) if n else np.zeros((0, len(cols)), a["x"].dtype)
@@ -233,7 +263,8 @@ def _table(particles: Particles, Jp: Optional[torch.Tensor]) -> tuple[list[str],
 
 
 def export_csv(path: PathLike, particles: Particles, Jp: Optional[torch.Tensor] = None) -> None:
-    """Write one CSV row per particle (header ``x,y,vx,vy,F00,...,C11,mass,vol,E,nu[,Jp],material``), atomically.
+    """Write one CSV row per particle (header ``x,y[,z],vx,vy[,vz],F00,...,C11|C22,mass,vol,E,nu[,Jp],material``),
+    atomically; :func:`import_csv` reads it back.
 
     Floats are written with enough digits to read back exactly (9 for float32, 17 for float64).
     """
@@ -247,7 +278,8 @@ def export_csv(path: PathLike, particles: Particles, Jp: Optional[torch.Tensor] 
 
 
 def export_ply(path: PathLike, particles: Particles) -> None:
-    """Write an ASCII PLY point cloud (vertex properties ``x y z mass``, z = 0) for viewers such as MeshLab.
+    """Write an ASCII PLY point cloud (vertex properties ``x y z mass``; z = 0 for 2D particles) for viewers such as
+    MeshLab; :func:`read_ply` reads it back.
 
     The property type is ``float`` for float32 particles and ``double`` for float64, written exactly.
     """
@@ -261,5 +293,214 @@ def export_ply(path: PathLike, particles: Particles) -> None:
         for prop in ("x", "y", "z", "mass"):
             f.write(f"property {kind} {prop}\n")
         f.write("end_header\n")
-        for (px, py), m in zip(x, mass):
-            f.write(f"{px:.{digits}g} {py:.{digits}g} 0 {m:.{digits}g}\n")
+        for p, m in zip(x, mass):
+            z = f"{p[2]:.{digits}g}" if x.shape[1] == 3 else "0"
+            f.write(f"{p[0]:.{digits}g} {p[1]:.{digits}g} {z} {m:.{digits}g}\n")
+
+
+# --------------------------------------------------------------------------------------------------- readers
+
+# PLY property types -> numpy dtypes (both the names of the PLY spec and their sized aliases).
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+             "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+             "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _text_error(op: str, path: str, why: str) -> ValueError:
+    return ValueError(f"{op}: {path!r} is not a readable file of this kind: {why}")
+
+
+def read_ply(path: PathLike) -> dict[str, np.ndarray]:
+    """The vertex properties of a PLY file (ascii, binary_little_endian or binary_big_endian) as name -> [N] arrays
+    in the file's types (``float`` -> float32, ``double`` -> float64, so our exports read back bit for bit).
+
+    Other elements (faces, ...) are skipped where they follow the vertices; list properties on vertices are refused.
+    Raises FileNotFoundError, or ValueError naming the file for anything that is not a well-formed PLY.
+    """
+    op = "read_ply"
+    name = os.fspath(path)
+    if not os.path.isfile(name):
+        raise FileNotFoundError(f"{op}: {name!r} does not exist (or is not a file)")
+    with open(name, "rb") as f:
+        raw = f.read()
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise _text_error(op, name, "no 'ply' magic line or no 'end_header'")
+    try:
+        header = raw[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise _text_error(op, name, "the header is not ASCII text") from None
+    body_start = raw.index(b"\n", end) + 1 if b"\n" in raw[end:] else len(raw)
+    fmt, elements = None, []
+    for line in header[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                elements.append((words[1], int(words[2]), []))
+            except ValueError:
+                raise _text_error(op, name, f"bad element line {line!r}") from None
+        elif words[0] == "property" and elements:
+            if words[1] == "list":
+                elements[-1][2].append((words[-1], None))
+            elif len(words) == 3 and words[1] in PLY_TYPES:
+                elements[-1][2].append((words[2], PLY_TYPES[words[1]]))
+            else:
+                raise _text_error(op, name, f"bad property line {line!r}")
+        else:
+            raise _text_error(op, name, f"unexpected header line {line!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise _text_error(op, name, f"unknown format {fmt!r}")
+    vertex = next((e for e in elements if e[0] == "vertex"), None)
+    if vertex is None:
+        raise _text_error(op, name, "it has no 'element vertex'")
+    before = elements[:elements.index(vertex)]
+    if before:
+        raise _text_error(op, name, "elements before 'vertex' are not supported")
+    _, n, props = vertex
+    if any(t is None for _, t in props):
+        raise _text_error(op, name, "list properties on vertices are not supported")
+    if fmt == "ascii":
+        lines = raw[body_start:].decode("ascii", errors="replace").splitlines()
+        if len(lines) < n:
+            raise _text_error(op, name, f"{n} vertices declared, {len(lines)} lines found")
+        rows = [line.split() for line in lines[:n]]
+        if any(len(r) != len(props) for r in rows):
+            raise _text_error(op, name, f"a vertex line does not have {len(props)} values")
+        try:
+            # Decimal text -> float64 -> the property type: exact for text written with 9 (float) or 17 digits.
+            return {p: np.array([float(r[k]) for r in rows], dtype=np.float64).astype(t)
+                    for k, (p, t) in enumerate(props)}
+        except ValueError as e:
+            raise _text_error(op, name, f"a vertex value is not a number ({e})") from None
+    order = "<" if fmt == "binary_little_endian" else ">"
+    dtype = np.dtype([(p, order + t) for p, t in props])
+    if len(raw) - body_start < n * dtype.itemsize:
+        raise _text_error(op, name, f"truncated: {n} vertices of {dtype.itemsize} bytes declared")
+    table = np.frombuffer(raw, dtype=dtype, count=n, offset=body_start)
+    return {p: table[p].astype(table[p].dtype.newbyteorder("=")) for p, _ in props}
+
+
+def import_csv(path: PathLike, dtype: torch.dtype = torch.float64, device=None) -> LoadedParticles:
+    """Read a file written by :func:`export_csv` back into ``(particles, Jp)``; bit-exact for the dtype it was
+    written in (pass ``dtype`` = that dtype). The dimension (2 or 3) comes from the header."""
+    op = "import_csv"
+    name = os.fspath(path)
+    if not os.path.isfile(name):
+        raise FileNotFoundError(f"{op}: {name!r} does not exist (or is not a file)")
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{op}: dtype must be torch.float32 or torch.float64, got {dtype}")
+    try:
+        with open(name, "r", encoding="ascii") as f:
+            header = f.readline().strip().split(",")
+            rows = [line.strip().split(",") for line in f if line.strip()]
+    except (UnicodeDecodeError, OSError) as e:
+        raise _text_error(op, name, f"{type(e).__name__}: {e}") from None
+    dim = 3 if "z" in header else 2
+    names, _, _ = _table(Particles.uniform(torch.zeros(0, dim, dtype=torch.float64), 1.0, 1.0, 1.0, 0.0), None)
+    has_jp = "Jp" in header
+    want = names + (["Jp"] if has_jp else []) + ["material"]
+    if header != want:
+        raise _text_error(op, name, f"header {header} is not the export_csv header {want}")
+    if any(len(r) != len(want) for r in rows):
+        raise _text_error(op, name, f"a row does not have {len(want)} values")
+    try:
+        table = np.array([[float(v) for v in r[:-1]] for r in rows], dtype=np.float64).reshape(len(rows), -1)
+        material = np.array([int(r[-1]) for r in rows], dtype=np.int64)
+    except ValueError as e:
+        raise _text_error(op, name, f"a value is not a number ({e})") from None
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    col = {k: torch.from_numpy(table[:, i].astype(np_dtype)) for i, k in enumerate(want[:-1])}
+    n = len(rows)
+    axes = AXES[:dim]
+    x = torch.stack([col[a] for a in axes], 1) if n else torch.zeros(0, dim, dtype=dtype)
+    v = torch.stack([col["v" + a] for a in axes], 1) if n else torch.zeros(0, dim, dtype=dtype)
+    mats = {k: (torch.stack([col[f"{k}{i}{j}"] for i in range(dim) for j in range(dim)], 1).reshape(n, dim, dim)
+                if n else torch.zeros(0, dim, dim, dtype=dtype)) for k in ("F", "C")}
+    p = Particles(x=x, mass=col["mass"], vol=col["vol"], E=col["E"], nu=col["nu"],
+                  material=torch.from_numpy(material), v=v, F=mats["F"], C=mats["C"])
+    Jp = col.get("Jp")
+    if device is not None:
+        p = Particles(**{k: getattr(p, k).to(device) for k in ("x", "mass", "vol", "E", "nu", "material", "v", "F",
+                                                                "C")})
+        Jp = None if Jp is None else Jp.to(device)
+    return LoadedParticles(p, Jp)
+
+
+def load_point_cloud(path: PathLike, dim: int = 3, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """Positions [N, dim] (world units) from a point-cloud file, chosen by extension:
+
+    ``.npz`` an mpmtorch particle file (its x) or an archive holding one [N, dim] array (``points`` or ``x``);
+    ``.npy`` one [N, dim] array; ``.ply`` vertex x, y(, z); ``.csv`` columns x, y(, z) by header name;
+    ``.xyz`` / ``.txt`` whitespace-separated rows of dim numbers. ``dim`` is 2 or 3; a 3D file read with dim=2
+    is refused (rather than silently dropping z), a 2D PLY (all z = 0) read with dim=2 keeps x, y. Values keep the
+    file's float dtype unless ``dtype`` is given. Raises FileNotFoundError, or ValueError naming the file.
+    """
+    op = "load_point_cloud"
+    name = os.fspath(path)
+    if dim not in DIMENSIONS:
+        raise ValueError(f"{op}: dim must be 2 or 3, got {dim!r}")
+    if not os.path.isfile(name):
+        raise FileNotFoundError(f"{op}: {name!r} does not exist (or is not a file)")
+    ext = os.path.splitext(name)[1].lower()
+    if ext == ".npz":
+        try:
+            with np.load(name, allow_pickle=False) as data:
+                keys = list(data.files)
+                if FORMAT_KEY in keys:
+                    a = load_particles(name).particles.x.numpy()
+                else:
+                    key = next((k for k in ("points", "x") if k in keys), keys[0] if len(keys) == 1 else None)
+                    if key is None:
+                        raise _text_error(op, name, f"no 'points' or 'x' array among {sorted(keys)}")
+                    a = data[key]
+        except _READ_ERRORS as e:
+            raise _text_error(op, name, f"numpy cannot read it ({type(e).__name__}: {e})") from None
+    elif ext == ".npy":
+        try:
+            a = np.load(name, allow_pickle=False)
+        except _READ_ERRORS as e:
+            raise _text_error(op, name, f"numpy cannot read it ({type(e).__name__}: {e})") from None
+    elif ext == ".ply":
+        props = read_ply(name)
+        missing = [ax for ax in AXES[:dim] if ax not in props]
+        if missing:
+            raise _text_error(op, name, f"no vertex properties {missing}")
+        if dim == 2 and "z" in props and np.any(props["z"] != 0):
+            raise _text_error(op, name, "it is a 3D cloud (z != 0) but dim=2 was asked for")
+        a = np.stack([props[ax] for ax in AXES[:dim]], axis=1)
+    elif ext in (".csv", ".xyz", ".txt"):
+        try:
+            with open(name, "r", encoding="ascii") as f:
+                lines = [line.strip() for line in f if line.strip() and not line.startswith("#")]
+        except (UnicodeDecodeError, OSError) as e:
+            raise _text_error(op, name, f"{type(e).__name__}: {e}") from None
+        sep = "," if ext == ".csv" else None
+        cols = None
+        if lines and ext == ".csv":
+            header = [h.strip() for h in lines[0].split(",")]
+            if all(ax in header for ax in AXES[:dim]):
+                cols = [header.index(ax) for ax in AXES[:dim]]
+                lines = lines[1:]
+            if dim == 2 and "z" in header:
+                raise _text_error(op, name, "it has a z column but dim=2 was asked for")
+        try:
+            rows = [[float(v) for v in line.split(sep)] for line in lines]
+        except ValueError as e:
+            raise _text_error(op, name, f"a value is not a number ({e})") from None
+        if cols is not None:
+            rows = [[r[c] for c in cols] for r in rows]
+        a = np.array(rows, dtype=np.float64).reshape(len(rows), -1) if rows else np.zeros((0, dim))
+    else:
+        raise ValueError(f"{op}: {name!r}: unknown point-cloud extension {ext!r} (use .npz, .npy, .ply, .csv, .xyz)")
+    if a.ndim != 2 or a.shape[1] != dim:
+        raise _text_error(op, name, f"points must have shape [N, {dim}], got {list(a.shape)}")
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise _text_error(op, name, "it has non-finite coordinates")
+    t = torch.from_numpy(np.ascontiguousarray(a).copy())
+    return t if dtype is None else t.to(dtype)
