@@ -100,7 +100,8 @@ def test_shipped_blob_mesh():
     mesh = trimesh.load(path, force="mesh")
     assert mesh.is_watertight and s.volume == pytest.approx(abs(mesh.volume) * 0.6 ** 3, rel=1e-9)
     assert sampled_volume(s) == pytest.approx(s.volume, rel=0.03)
-    assert s.bbox[5] - s.bbox[2] == pytest.approx(0.6, abs=2 * 0.6 / 96)
+    assert max(s.bbox[a + 3] - s.bbox[a] for a in range(3)) == pytest.approx(0.6, abs=2 * 0.6 / 96)
+    assert s.bbox[4] - s.bbox[1] == pytest.approx(0.6, abs=2 * 0.6 / 96)  # the ears make it tallest along y (up)
 
 
 @pytest.mark.parametrize("ext", ["ply", "obj", "stl"])

@@ -218,8 +218,9 @@ def points_solid(points, voxel: float, name: str = "points") -> Solid:
 
 
 def blob_mesh(subdivisions: int = 4):
-    """The shipped test mesh: a unit icosphere pushed out radially into a round body with two ears and a snout
-    (star-shaped, so it stays closed and free of self-intersections). Returns a ``trimesh.Trimesh`` whose bounding
+    """The shipped test mesh: a unit icosphere (subdivision 4: 2562 vertices, 5120 faces) pushed out radially into a
+    round body with two ears (up, +y) and a snout (+z) (star-shaped, so it stays closed and free of
+    self-intersections). Returns a ``trimesh.Trimesh`` whose bounding
     box is centred at 0 with a longest side of 1."""
     trimesh = _trimesh()
     mesh = trimesh.creation.icosphere(subdivisions=subdivisions)
@@ -230,9 +231,10 @@ def blob_mesh(subdivisions: int = 4):
         d = d / np.linalg.norm(d)
         return height * np.exp(-(1.0 - u @ d) / width)
 
-    r = (1.0 + bump((0.35, 0.25, 1.0), 0.9, 0.02) + bump((-0.35, 0.25, 1.0), 0.9, 0.02)
-         + bump((0.0, 1.0, -0.1), 0.25, 0.05) + 0.05 * np.sin(3.0 * u[:, 0]) * np.cos(2.0 * u[:, 1]))
-    r = r * np.where(u[:, 2] < 0, 1.0 - 0.15 * u[:, 2] ** 2, 1.0)  # a flatter bottom to sit on
+    # World y is up: ears up and slightly back, the snout toward +z (the front view's viewer).
+    r = (1.0 + bump((0.35, 1.0, -0.25), 0.9, 0.02) + bump((-0.35, 1.0, -0.25), 0.9, 0.02)
+         + bump((0.0, -0.1, 1.0), 0.25, 0.05) + 0.05 * np.sin(3.0 * u[:, 0]) * np.cos(2.0 * u[:, 2]))
+    r = r * np.where(u[:, 1] < 0, 1.0 - 0.15 * u[:, 1] ** 2, 1.0)  # a flatter bottom to sit on
     v = u * r[:, None]
     v = (v - 0.5 * (v.min(0) + v.max(0))) / float((v.max(0) - v.min(0)).max())
     return trimesh.Trimesh(vertices=v, faces=mesh.faces, process=True)
