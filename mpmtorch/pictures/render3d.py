@@ -174,6 +174,14 @@ def render_density_3d(x, mass, view="front", *, dx: float, reference_column_dens
     return density_to_rgb(sigma, reference_column_density, zero=zero, low=low, high=high)
 
 
+def _peak_column_density(x, mass, views, dx, kwargs) -> float:
+    """The largest projected density over ``views``: one colour reference for a set of pictures."""
+    opts = {k: kwargs[k] for k in ("center", "half_width", "pixels", "order", "backend") if k in kwargs}
+    with torch.no_grad():
+        peaks = [float(projected_density(x, mass, v, dx=dx, **opts).max()) for v in views]
+    return max(max(peaks), 1e-300)
+
+
 def render_views_3d(x, mass, *, dx: float, views: Sequence = ("front", "side", "top"),
                     labels: Optional[Sequence[str]] = None, kind: str = "density", **kwargs):
     """Three (or any number of) orthographic views side by side with labels, one framing for all: a ``PIL.Image``.
@@ -188,12 +196,7 @@ def render_views_3d(x, mass, *, dx: float, views: Sequence = ("front", "side", "
         m = torch.ones(x.shape[0], dtype=torch.float64) if mass is None else mass
         kwargs["normals"] = point_normals(x, m, dx, kwargs.get("order", 2))
     if kind == "density" and kwargs.get("reference_column_density") is None:
-        with torch.no_grad():
-            peaks = [float(projected_density(x, mass, v, dx=dx, center=kwargs["center"],
-                                             half_width=kwargs["half_width"], pixels=kwargs.get("pixels", DEFAULT_PIXELS),
-                                             order=kwargs.get("order", 2), backend=kwargs.get("backend", "compiled")).max())
-                     for v in views]
-        kwargs["reference_column_density"] = max(max(peaks), 1e-300)
+        kwargs["reference_column_density"] = _peak_column_density(x, mass, views, dx, kwargs)
     pics = []
     for v in views:
         if kind == "density":
@@ -308,10 +311,5 @@ def turntable_frames(x, mass, *, dx: float, frames: int = 24, elevation_deg: flo
         kwargs.setdefault("normals", point_normals(p, m, dx, kwargs.get("order", 2)))
         return [render_points_3d(p, m, v, dx=dx, **kwargs) for v in views]
     if kwargs.get("reference_column_density") is None:
-        with torch.no_grad():
-            kwargs["reference_column_density"] = max(
-                float(projected_density(x, mass, views[0], dx=dx, center=kwargs["center"],
-                                        half_width=kwargs["half_width"], pixels=kwargs.get("pixels", DEFAULT_PIXELS),
-                                        order=kwargs.get("order", 2), backend=kwargs.get("backend", "compiled")).max()),
-                1e-300)
+        kwargs["reference_column_density"] = _peak_column_density(x, mass, views[:1], dx, kwargs)
     return [render_density_3d(x, mass, v, dx=dx, **kwargs) for v in views]
