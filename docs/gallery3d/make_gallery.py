@@ -22,7 +22,7 @@ CENTER, HALF = (0.5, 0.5, 0.5), 0.42
 def main() -> None:
     bodies = {
         "sphere": solids.sphere(CENTER, 0.3),
-        "torus": solids.torus(CENTER, 0.25, 0.1, axis="y"),
+        "torus": solids.torus(CENTER, 0.25, 0.1, axis="z"),  # a standing ring: the turntable shows it turn
         "blob": meshes.mesh_solid(meshes.data_path(meshes.BLOB_MESH), center=CENTER, size=0.6, voxel_res=96),
     }
     frame = dict(center=CENTER, half_width=HALF, pixels=200)

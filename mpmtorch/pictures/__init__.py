@@ -1,1 +1,2 @@
-"""Pictures: mass and point renderings, animations, shape metrics."""
+"""Pictures: mass and point renderings (2D: render; 3D projected density, lit points and turntables: render3d),
+animations, shape metrics."""
