@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from mpmtorch.app import build
-from mpmtorch.app.config import ConfigError, ShapeConfig, register_configs, validate
+from mpmtorch.app.config import ConfigError, DiskConfig, register_configs, validate
 from mpmtorch.app.morph import run_morph
 from mpmtorch.app.simulate import run_simulate
 from mpmtorch.shapes.pointcloud_io import load_particles
@@ -21,7 +21,10 @@ CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..",
 TINY = ["sim.n_cells=16", "sim.steps=20", "logging.tensorboard=false", "logging.progress=false",
         "logging.render_px=64"]
 MORPH_EXPERIMENTS = sorted(os.path.splitext(os.path.basename(p))[0]
-                           for p in glob.glob(os.path.join(CONFIG_DIR, "experiment", "fig*.yaml")))
+                           for p in glob.glob(os.path.join(CONFIG_DIR, "experiment", "*.yaml")))
+STUDY_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "experiments", "study"))
+STUDY_EXPERIMENTS = sorted(os.path.splitext(os.path.basename(p))[0]
+                           for p in glob.glob(os.path.join(STUDY_DIR, "experiment", "*.yaml")))
 SIMULATE_EXPERIMENTS = sorted(os.path.splitext(os.path.basename(p))[0]
                               for p in glob.glob(os.path.join(CONFIG_DIR, "simulate_experiment", "*.yaml")))
 REPORT_SCENES = {"fig1_topology", "fig3_expand", "fig3_jump", "fig4_genus2_to_4", "fig4_genus1_to_4",
@@ -67,6 +70,20 @@ def test_morph_experiment_runs_end_to_end(name, tmp_path):
         assert os.path.exists(os.path.join(out, f)), f
     for stage in range(1, int(cfg.chain)):
         assert os.path.exists(os.path.join(out, f"final_stage{stage}.npz"))
+
+
+@pytest.mark.parametrize("name", STUDY_EXPERIMENTS)
+def test_study_experiment_composes_and_runs(name, tmp_path):
+    """experiments/study (read with --config-dir) composes onto the packaged configs and runs at a tiny size."""
+    cfg = _compose([f"hydra.searchpath=[file://{STUDY_DIR}]", f"experiment={name}", "optim.max_iterations=1",
+                    f"output_root={tmp_path}"] + TINY)
+    validate(cfg)
+    threads = torch.get_num_threads()
+    try:
+        metrics = run_morph(cfg, str(tmp_path / name))
+    finally:
+        torch.set_num_threads(threads)  # the study runs on one thread
+    assert np.isfinite(metrics["loss"])
 
 
 @pytest.mark.parametrize("name", SIMULATE_EXPERIMENTS)
@@ -140,7 +157,7 @@ def test_chain_targets_are_validated_as_shapes():
 
 
 def test_split_shape_moves_the_halves_apart_and_keeps_the_area():
-    s = OmegaConf.merge(OmegaConf.structured(ShapeConfig), {"shape": "disk", "size": [0.4, 0.4], "split_gap": 0.2})
+    s = OmegaConf.merge(OmegaConf.structured(DiskConfig), {"size": [0.4, 0.4], "split_gap": 0.2})
     whole = build.make_shape(OmegaConf.merge(s, {"split_gap": 0.0}))
     split = build.make_shape(s)
     dx = 1 / 256

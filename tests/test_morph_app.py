@@ -10,12 +10,15 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
+from hydra.utils import get_object
 from omegaconf import OmegaConf
 from PIL import Image
 
 import mpmtorch.app.morph as morph_app
-from mpmtorch.app import build
-from mpmtorch.app.config import ConfigError, register_configs, validate, validate_common
+from mpmtorch.app import build, registry
+from mpmtorch.app.config import (BODY_SCHEMAS, MATERIAL_SCHEMAS, SOLVER_SCHEMAS, ConfigError, register_configs,
+                                 validate, validate_common)
+from mpmtorch.shapes.pointcloud_io import save_particles
 from mpmtorch.app.morph import run_morph
 from mpmtorch.app.outputs import RunDirectoryError
 from mpmtorch.app.simulate import run_simulate
@@ -41,6 +44,16 @@ def picture(tmp_path):
     return str(path)
 
 
+@pytest.fixture
+def particle_file(tmp_path):
+    """An npz particle set, for shape=file."""
+    from mpmtorch.shapes import primitives as shp
+
+    path = tmp_path / "body.npz"
+    save_particles(str(path), shp.sample_particles(shp.disk((0.5, 0.5), 0.3), 1 / 16, ppc=2))
+    return str(path)
+
+
 def _compose(overrides, name="morph"):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         return compose(config_name=name, overrides=overrides)
@@ -51,31 +64,92 @@ def _options(group):
 
 
 def _instantiate(cfg):
+    """Build every object of ``cfg`` and check each is what its option's ``_target_`` names."""
     dtype = build.DTYPES[cfg.sim.dtype]
     grid = build.make_grid(cfg.sim)
     particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, 0)
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
+    assert isinstance(build.make_material(cfg.material), get_object(cfg.material._target_))
+    if cfg.scene.body.shape != "file":
+        assert build.make_shape(cfg.scene.body).contains(particles.x).all()
     if "target" in cfg:
-        tx, tm, _ = build.make_target_points(cfg.target, grid, dtype, 0)
-        build.make_loss(cfg.loss, grid, particles, tx, tm, cfg.sim.order, cfg.sim.backend)
-        build.make_solver(cfg.optim)
-    build.make_controls(cfg.control, cfg.sim.steps, particles)
+        tx, tm, _ = build.make_target_points(cfg.target, grid, dtype, 0, body=particles)
+        loss = build.make_loss(cfg.loss, grid, particles, tx, tm, cfg.sim.order, cfg.sim.backend)
+        for name in cfg.loss:
+            term = loss.term(name)
+            if cfg.loss[name].weight > 0:
+                assert isinstance(term, get_object(cfg.loss[name]._target_)), name
+            else:
+                assert term is None, name
+        assert isinstance(build.make_solver(cfg.optim), get_object(cfg.optim._target_))
+    controls = build.make_controls(cfg.control, cfg.sim.steps, particles)
+    assert controls.mode == cfg.control.mode
+    assert controls.steps == list(range(0, cfg.sim.steps, cfg.control.stride))
     return sim
 
 
 GROUPS = ["scene", "target", "material", "sim", "control", "loss", "optim", "logging", "experiment"]
 
 
-@pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
-def test_every_option_composes_and_instantiates(group, option, picture):
+def _group_overrides(group, option, picture, particle_file):
     overrides = [f"{group}={option}"]
     if group == "scene" and option == "image":
-        overrides.append(f"scene.body.image={picture}")
+        overrides.append(f"scene.body.path={picture}")
     if group == "target" and option == "image":
-        overrides.append(f"target.region.image={picture}")
-    cfg = _compose(overrides)
+        overrides.append(f"target.region.path={picture}")
+    if group == "scene" and option == "file":
+        overrides.append(f"scene.body.path={particle_file}")
+    if group == "loss" and option == "position":
+        overrides.append("target=scaled_body")
+    return overrides
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
+def test_every_option_composes_and_instantiates(group, option, picture, particle_file):
+    cfg = _compose(_group_overrides(group, option, picture, particle_file))
     validate(cfg)
     _instantiate(cfg)
+
+
+@pytest.mark.parametrize("package", ["scene.body", "target.region"])
+@pytest.mark.parametrize("option", _options("shape"))
+def test_every_shape_composes_and_instantiates_as_body_and_target(option, package, picture, particle_file):
+    if package == "target.region" and option == "file":
+        with pytest.raises((ConfigCompositionException, ConfigError)):  # a particle set is no target region
+            validate(_compose(["target=disk", f"shape@{package}=file", f"{package}.path={particle_file}"]))
+        return
+    # From options that set only the keys every shape has (center, size): another shape's knobs would not fit.
+    overrides = ["scene=file" if option == "file" else "scene=disk", "target=disk", f"shape@{package}={option}"]
+    if option in ("image", "file"):
+        overrides.append(f"{package}.path={picture if option == 'image' else particle_file}")
+    if option == "text":
+        overrides.append(f"{package}.size=[0.9,0.4]")
+    cfg = _compose(overrides)
+    validate(cfg)
+    assert OmegaConf.select(cfg, package).shape == option
+    _instantiate(cfg)
+
+
+def test_every_kind_of_the_library_has_a_schema_and_an_option():
+    """The kinds come from the library (registry); each has its schema and its option file naming its _target_."""
+    def targets(group):
+        return {o: OmegaConf.load(os.path.join(CONFIG_DIR, group, f"{o}.yaml")).get("_target_") for o in _options(group)}
+
+    assert set(MATERIAL_SCHEMAS) == set(registry.materials()) == set(_options("material"))
+    for name, cls in registry.materials().items():
+        assert get_object(targets("material")[name]) is cls
+    shapes = {**registry.SHAPES, **registry.PARTICLE_SETS}
+    assert set(BODY_SCHEMAS) == set(shapes) == set(_options("shape"))
+    for name, factory in shapes.items():
+        assert get_object(targets("shape")[name]) is factory
+    assert set(SOLVER_SCHEMAS) == set(registry.solvers()) == set(_options("optim"))
+    for name, cls in registry.solvers().items():
+        assert get_object(targets("optim")[name]) is cls
+    assert {OmegaConf.load(os.path.join(CONFIG_DIR, "control", f"{o}.yaml")).mode for o in _options("control")} == \
+        set(registry.CONTROL_MODES)
+    for o in _options("control"):
+        assert targets("control")[o] == registry.F_CONTROL_TARGET
+    assert set(registry.loss_terms()) >= {"grid_mass", "position", "velocity", "deformation"}
 
 
 def test_simulate_config_composes():
@@ -84,24 +158,76 @@ def test_simulate_config_composes():
     _instantiate(cfg)
 
 
-def test_misspelled_key_names_it():
+@pytest.mark.parametrize("overrides,key", [
+    (["optim.lrr=0.1"], "lrr"),
+    (["optim.lr=0.1"], "lr"),  # a knob of the joint optimizers, not of algorithm1
+    (["optim=adam", "optim.step_size=1"], "step_size"),
+    (["material.theta_c=0.1"], "theta_c"),  # a snow knob on fixed_corotated
+    (["scene.body.points=6"], "points"),  # a star knob on a disk
+    (["scene=ring", "scene.body.holes=2"], "holes"),
+    (["target.region.inner_ratioo=0.3"], "inner_ratioo"),
+    (["loss.grid_mass.penaltyy=2"], "penaltyy"),
+    (["loss.penalty=2"], "penalty"),
+    (["control.strde=2"], "strde"),
+])
+def test_misspelled_key_names_it(overrides, key):
     with pytest.raises(ConfigCompositionException) as err:
-        _compose(["optim.lrr=0.1"])
-    assert "lrr" in str(err.value.__cause__) or "lrr" in str(err.value)
+        _compose(overrides)
+    assert key in str(err.value.__cause__) or key in str(err.value)
 
 
-def test_wrong_type_names_it():
+@pytest.mark.parametrize("overrides,key", [(["sim.steps=many"], "steps"), (["material=snow", "material.theta_c=abc"],
+                                                                           "theta_c"),
+                                           (["scene=holes2", "scene.body.holes=two"], "holes"),
+                                           (["loss.grid_mass.weight=heavy"], "weight")])
+def test_wrong_type_names_it(overrides, key):
     with pytest.raises(ConfigCompositionException) as err:
-        _compose(["sim.steps=many"])
-    assert "sim.steps" in str(err.value.__cause__) or "steps" in str(err.value)
+        _compose(overrides)
+    assert key in str(err.value.__cause__) or key in str(err.value)
 
 
-@pytest.mark.parametrize("override,key", [("sim.n_cells=3", "sim.n_cells"), ("material.nu=0.5", "material.nu"),
-                                          ("optim.algorithm=sgd", "optim.algorithm"), ("control.stride=0",
-                                                                                        "control.stride")])
-def test_out_of_range_value_names_the_key(override, key):
+@pytest.mark.parametrize("overrides,key", [
+    (["sim.n_cells=3"], "sim.n_cells"), (["material.nu=0.5"], "material.nu"),
+    (["optim.algorithm=sgd"], "optim.algorithm"), (["optim.algorithm=adam"], "optim.algorithm"),
+    (["control.stride=0"], "control.stride"), (["control.mode=twist"], "control.mode"),
+    (["material=snow", "material.theta_c=2"], "material.theta_c"),
+    (["scene=ring", "scene.body.inner_ratio=1.5"], "scene.body.inner_ratio"),
+    (["target=star", "target.region.points=2"], "target.region.points"),
+    (["scene.body.shape=ring"], "scene.body.shape"),  # the name must be the shape the _target_ builds
+    (["loss.grid_mass.penalty=-1"], "loss.grid_mass.penalty"),
+    (["loss.grid_mass.weight=0"], "loss"),
+    (["loss.velocity.weight=-1"], "loss.velocity.weight"),
+    (["optim=adam", "optim.lr=0"], "optim.lr"),
+    (["optim=adam", "optim.kind=lbfgs"], "optim.kind"),
+])
+def test_out_of_range_value_names_the_key(overrides, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        validate(_compose([override]))
+        validate(_compose(overrides))
+
+
+@pytest.mark.parametrize("override,key", [("+optim.lrr=1", "optim.lrr"), ("+sim.stepz=5", "sim.stepz"),
+                                          ("+scene.body.pointz=3", "scene.body.pointz"), ("+seeed=1", "seeed"),
+                                          ("+loss.grid_mass.refine=2", "loss.grid_mass.refine"),
+                                          ("+material.theta_c=0.1", "material.theta_c")])
+def test_key_added_with_plus_is_refused_naming_it(override, key):
+    cfg = _compose([override])  # Hydra lets + add a key to a structured config; validation refuses it
+    with pytest.raises(ConfigError, match=rf"'{key.replace('.', chr(92) + '.')}'.*'\+'"):
+        validate(cfg)
+
+
+def test_key_added_with_plus_is_refused_by_simulate_too():
+    with pytest.raises(ConfigError, match=r"'sim\.stepz'"):
+        validate_common(_compose(["+sim.stepz=5"], name="simulate"))
+
+
+def test_unset_mandatory_value_names_the_key():
+    with pytest.raises(ConfigError, match=r"scene\.body\.path.*must be given"):
+        validate(_compose(["scene=image"]))
+
+
+def test_chain_target_with_an_unknown_key_names_it():
+    with pytest.raises(ConfigError, match=r"chain_targets\[0\]\.split_gapp"):
+        validate(_compose(["chain=2", "chain_targets=[{split_gapp: 0.1}]"]))
 
 
 def _events(run_dir):
@@ -178,6 +304,33 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
     ma, mb = (json.load(open(os.path.join(d, "metrics.json"))) for d in (full, cut))
     assert ma["iterations"] == mb["iterations"] == 4
     assert ma["loss"] == mb["loss"]
+
+
+def test_resolved_config_names_its_targets_and_rebuilds(tmp_path):
+    """config_resolved.yaml carries the _target_ keys: loaded back, it builds the same objects."""
+    out = str(tmp_path / "run")
+    run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false", "material=snow"]), out)
+    saved = OmegaConf.load(os.path.join(out, "config_resolved.yaml"))
+    assert saved.material._target_ == "mpmtorch.physics.materials.Snow"
+    assert saved.control._target_ == registry.F_CONTROL_TARGET and saved.control._partial_
+    assert saved.optim._target_ == "mpmtorch.control.solvers.Algorithm1"
+    assert type(build.make_material(saved.material)).__name__ == "Snow"
+
+
+def test_resume_refuses_a_run_directory_of_the_old_config_layout(tmp_path):
+    """A run written before configs named their _target_ (material.kind, loss.penalty, ...) cannot resume: its
+    checkpoint fingerprints hash the old layout. The refusal says so and what to do."""
+    over = TINY + ["optim.max_iterations=1", "logging.tensorboard=false"]
+    out = str(tmp_path / "run")
+    run_morph(_compose(over), out)
+    path = os.path.join(out, "config_resolved.yaml")
+    old = OmegaConf.to_container(OmegaConf.load(path))
+    old["material"] = {"kind": "fixed_corotated", "E": 100.0, "nu": 0.3}
+    old["loss"] = {"grid_mass": 1.0, "penalty": 1.0, "target_refine": 1, "position": 0.0}
+    OmegaConf.save(OmegaConf.create(old), path)
+    with pytest.raises(ConfigError, match=r"no _target_.*overwrite=true"):
+        run_morph(_compose(over + ["resume=true"]), out)
+    run_morph(_compose(over + ["overwrite=true"]), out)  # what the message says works
 
 
 def test_resume_refuses_a_mismatched_checkpoint(tmp_path):

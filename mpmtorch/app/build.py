@@ -1,24 +1,30 @@
-"""Building the layers' objects from a config: shapes, particles, simulator, losses, controls, solver."""
+"""Building the layers' objects from a config: shapes, particles, simulator, losses, controls, solver.
+
+Each object is ``hydra.utils.instantiate`` of its option's ``_target_`` (a partial completed here where it needs run-time
+arguments: the particle count, horizon, dtype, target point cloud), less the keys the app reads itself.
+"""
 
 from __future__ import annotations
 
+import inspect
 import os
 from typing import Optional
 
 import torch
+from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from ..shapes import primitives as shp
-from ..control.controls import ControlSchedule, neutral_control
+from ..control.controls import ControlSchedule
 from ..physics.grid import Grid, Walls
-from ..shapes.images import image_shape
-from ..control.losses import CompositeLoss, DeformationPenalty, GridMassLoss, PositionLoss, VelocityPenalty, WeightedTerm
-from ..physics.materials import FixedCorotated, Fluid, NeoHookean, Snow
-from ..control.solvers import Algorithm1, JointOptimizer
+from ..control.losses import CompositeLoss, WeightedTerm
 from ..physics.particles import Particles
-from ..shapes.pointcloud_io import load_particles
 from ..physics.simulator import Simulator
 from ..physics.stability import cfl_dt
+from .config import PARTICLE_KEYS, SOLVER_APP_KEYS, TERM_APP_KEYS
+
+# Keys of a shape option the app reads itself (its name, the split); the rest are arguments of its factory.
+SHAPE_APP_KEYS = ("shape", "split_gap")
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -27,10 +33,24 @@ def make_grid(sim_cfg) -> Grid:
     return Grid.square(int(sim_cfg.n_cells))
 
 
+def _build(node, app_keys=(), **kwargs):
+    """``instantiate`` of a config node (resolved, less ``app_keys``), with ``kwargs`` for run-time arguments."""
+    plain = OmegaConf.to_container(node, resolve=True) if not isinstance(node, dict) else dict(node)
+    for k in app_keys:
+        plain.pop(k, None)
+    if "path" in plain and plain["path"] is not None:
+        plain["path"] = os.path.expanduser(plain["path"])
+    # _convert_=all: the library gets lists and dicts, not OmegaConf containers.
+    return instantiate(plain, _convert_="all", **kwargs)
+
+
 def make_shape(s) -> shp.Shape:
-    """A Shape from a ShapeConfig (not for shape=file, which is a particle set), split in two if s.split_gap > 0."""
-    shape = _base_shape(s)
-    return split_shape(shape, float(s.split_gap), float(s.center[0])) if s.split_gap > 0 else shape
+    """A Shape from a shape option (not for shape=file, which is a particle set), split in two if s.split_gap > 0."""
+    if s["shape"] == "file":
+        raise ValueError("make_shape: shape 'file' is a particle set, not a region")
+    shape = _build(s, SHAPE_APP_KEYS)
+    gap = float(s.get("split_gap", 0.0))
+    return split_shape(shape, gap, float(s["center"][0])) if gap > 0 else shape
 
 
 def split_shape(shape: shp.Shape, gap: float, cut_x: float) -> shp.Shape:
@@ -49,32 +69,10 @@ def split_shape(shape: shp.Shape, gap: float, cut_x: float) -> shp.Shape:
                      name=f"split({shape.name}, gap={gap:g})")
 
 
-def _base_shape(s) -> shp.Shape:
-    center, size = list(s.center), list(s.size)
-    if s.shape == "disk":
-        return shp.disk(center, size)
-    if s.shape == "ring":
-        return shp.ring(center, size, inner_ratio=s.inner_ratio)
-    if s.shape == "holes":
-        return shp.disk_with_holes(center, size, holes=int(s.holes))
-    if s.shape == "star":
-        return shp.star(center, size, points=int(s.points), inner_ratio=s.inner_ratio)
-    if s.shape == "heart":
-        return shp.heart(center, size)
-    if s.shape in ("square", "rectangle"):
-        return shp.rectangle(center, size)
-    if s.shape == "text":
-        return shp.text(s.text, center, size)
-    if s.shape == "image":
-        return image_shape(os.path.expanduser(s.image), center, size, threshold=s.threshold, invert=s.invert)
-    raise ValueError(f"make_shape: shape {s.shape!r} is not a region")
-
-
 def make_particles(scene_cfg, material_cfg, grid: Grid, dtype: torch.dtype, seed: int) -> Particles:
     body = scene_cfg.body
     if body.shape == "file":
-        loaded = load_particles(os.path.expanduser(body.file))
-        p = loaded.particles
+        p = _build(body, SHAPE_APP_KEYS).particles
         return Particles(x=p.x.to(dtype), mass=p.mass.to(dtype), vol=p.vol.to(dtype),
                          E=torch.full_like(p.mass.to(dtype), float(material_cfg.E)),
                          nu=torch.full_like(p.mass.to(dtype), float(material_cfg.nu)),
@@ -88,16 +86,8 @@ def make_particles(scene_cfg, material_cfg, grid: Grid, dtype: torch.dtype, seed
 
 
 def make_material(material_cfg):
-    kind = material_cfg.kind
-    if kind == "fixed_corotated":
-        return FixedCorotated()
-    if kind == "neo_hookean":
-        return NeoHookean()
-    if kind == "fluid":
-        return Fluid()
-    if kind == "snow":
-        return Snow(material_cfg.theta_c, material_cfg.theta_s, material_cfg.hardening)
-    raise ValueError(f"make_material: unknown material.kind {kind!r}")
+    """The material object of a material option (E and nu are per-particle: :func:`make_particles` takes them)."""
+    return _build(material_cfg, PARTICLE_KEYS)
 
 
 def make_simulator(sim_cfg, material_cfg, grid: Grid, particles: Particles) -> Simulator:
@@ -148,34 +138,35 @@ def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
 
 def make_loss(loss_cfg, grid: Grid, particles: Particles, target_x, target_mass, order: int, backend: str,
               density: float = 1.0) -> CompositeLoss:
+    """The weighted terms of ``loss_cfg`` with weight > 0. Each term's partial gets the run-time arguments its
+    signature asks for: target_x [M, 2], target_mass [M] (times the density), grid (refined by its
+    ``target_refine``), mass [N] of the particles, order, backend."""
+    runtime = {"target_x": target_x, "target_mass": target_mass * density, "mass": particles.mass, "order": order,
+               "backend": backend}
     terms = []
-    if loss_cfg.grid_mass > 0:
-        g = grid.refined(int(loss_cfg.target_refine))
-        terms.append(WeightedTerm(GridMassLoss(target_x, target_mass * density, g, particles.mass,
-                                               penalty=loss_cfg.penalty, order=order, backend=backend),
-                                  float(loss_cfg.grid_mass)))
-    if loss_cfg.position > 0:
-        terms.append(WeightedTerm(PositionLoss(target_x), float(loss_cfg.position)))
-    if loss_cfg.velocity > 0:
-        terms.append(WeightedTerm(VelocityPenalty(particles.mass), float(loss_cfg.velocity)))
-    if loss_cfg.deformation > 0:
-        terms.append(WeightedTerm(DeformationPenalty(), float(loss_cfg.deformation)))
+    for name in loss_cfg:
+        term = loss_cfg[name]
+        if float(term.weight) <= 0:
+            continue
+        partial = _build(term, TERM_APP_KEYS)
+        refine = int(term.get("target_refine", 1))
+        args = {**runtime, "grid": grid.refined(refine)}
+        wanted = inspect.signature(partial).parameters
+        bound = getattr(partial, "keywords", {})
+        terms.append(WeightedTerm(partial(**{k: v for k, v in args.items() if k in wanted and k not in bound}),
+                                  float(term.weight)))
     return CompositeLoss(terms)
 
 
 def make_controls(control_cfg, steps: int, particles: Particles) -> ControlSchedule:
-    ctrl = {}
-    for t in range(0, steps, int(control_cfg.stride)):
-        ctrl[t] = neutral_control(particles.n, control_cfg.mode, particles.dtype,
-                                  F=particles.F if control_cfg.mode == "set" and t == 0 else None)
-    return ControlSchedule(ctrl, control_cfg.mode)
+    """Neutral F controls every ``stride`` steps of the horizon, for the particles' count, dtype and device."""
+    controls = _build(control_cfg)(steps=steps, n=particles.n, dtype=particles.dtype, device=particles.x.device,
+                                   requires_grad=False)
+    # mode=set: the neutral control at step 0 is the particles' own F (a body started from a previous run's state).
+    if control_cfg.mode == "set" and particles.F is not None and 0 in controls.controls:
+        controls.controls[0] = particles.F.detach().clone()
+    return controls
 
 
 def make_solver(optim_cfg):
-    if optim_cfg.algorithm == "algorithm1":
-        return Algorithm1(step_size=optim_cfg.step_size, normalized=optim_cfg.normalized, shrink=optim_cfg.shrink,
-                          max_trials=optim_cfg.max_trials, armijo=optim_cfg.armijo, tol=optim_cfg.tol,
-                          max_iterations=optim_cfg.max_iterations, on_nonfinite=optim_cfg.on_nonfinite)
-    return JointOptimizer(optim_cfg.algorithm, lr=optim_cfg.lr, max_iterations=optim_cfg.max_iterations,
-                          tol=optim_cfg.tol, patience=optim_cfg.patience, clip_grad_norm=optim_cfg.clip_grad_norm,
-                          on_nonfinite=optim_cfg.on_nonfinite)
+    return _build(optim_cfg, SOLVER_APP_KEYS)

@@ -1,49 +1,138 @@
-"""Typed (structured) configs of the command-line apps, one dataclass per config group.
+"""Typed (structured) configs of the command-line apps: one schema per option, registered in Hydra's ConfigStore.
 
-Hydra merges the YAML files of ``mpmtorch/configs/`` onto these schemas, so a misspelled key or a value of the wrong
-type fails with a message naming it; :func:`validate` then checks ranges (``ConfigError`` names the key).
+Every option file of ``mpmtorch/configs/`` names the library class or factory it builds with ``_target_`` and is
+merged onto its schema, so a misspelled key or a value of the wrong type fails while composing, naming it. Groups
+whose options differ in their knobs (a shape, a material, a solver) have one schema per option, stored in the
+ConfigStore under ``schema/<group>/<option>`` and named first in the option file's defaults list; groups whose
+options only differ in values (sim, control, loss, logging, scene, target) have one schema, the field type in
+:class:`MorphConfig`. :func:`validate` then refuses keys added with ``+`` and values still missing (``???``) and checks
+ranges; its ``ConfigError`` names the key.
+
+The kinds (which materials, shapes, solvers, loss terms, control modes exist) come from :mod:`.registry`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+import os
+import typing
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
 
-from omegaconf import OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-SHAPES = ("disk", "ring", "holes", "star", "heart", "square", "rectangle", "text", "image", "file")
-MATERIALS = ("fixed_corotated", "neo_hookean", "fluid", "snow")
-ALGORITHMS = ("algorithm1", "adam", "lbfgs")
+from . import registry
+from .registry import target_name
+
 TARGET_KINDS = ("region", "body")
+WALLS = ("none", "slip", "sticky")
+BACKENDS = ("compiled", "reference")
+DTYPES = ("float32", "float64")
+OUT_OF_DOMAIN = ("clamp", "error")
+NONFINITE = ("skip", "stop")
 
 
 class ConfigError(ValueError):
-    """A config value is out of range or inconsistent; the message names the key."""
+    """A config value is out of range or inconsistent, or a key is unknown; the message names the key."""
+
+
+# ------------------------------------------------------------------------------------------------------------ shapes
 
 
 @dataclass
-class ShapeConfig:
-    """A region of the unit domain: a built-in shape, an image, or (scene only) a saved particle file."""
+class RegionConfig:
+    """A region of the unit domain: ``_target_`` a factory ``(center, size, ...) -> Shape``; ``shape`` its name in
+    :data:`registry.SHAPES` (choose another with ``shape@scene.body=NAME`` / ``shape@target.region=NAME``)."""
 
-    shape: str = "disk"
+    _target_: str = MISSING
+    shape: str = MISSING
     center: List[float] = field(default_factory=lambda: [0.5, 0.5])
     size: List[float] = field(default_factory=lambda: [0.4, 0.4])  # world units (width, height)
-    holes: int = 2  # shape=holes: genus
-    inner_ratio: float = 0.5  # ring: inner/outer radius; star: inner/outer radius
-    points: int = 5  # star
-    text: str = "MPM"
-    image: Optional[str] = None  # shape=image: path to a PNG/JPEG/GIF
-    threshold: float = 0.5
-    invert: bool = False
-    file: Optional[str] = None  # shape=file: an npz written by mpmtorch (e.g. a previous run's final.npz)
     # > 0: cut the shape along the vertical line through `center` and move the halves this far apart (world units),
-    # a body broken in two (report Figs. 1 and 6). Not for shape=file.
+    # a body broken in two (report Figs. 1 and 6). Applied by the app, not an argument of the factory.
     split_gap: float = 0.0
 
 
 @dataclass
+class DiskConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["disk"])
+    shape: str = "disk"
+
+
+@dataclass
+class RingConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["ring"])
+    shape: str = "ring"
+    inner_ratio: float = 0.5  # inner / outer radius
+
+
+@dataclass
+class HolesConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["holes"])
+    shape: str = "holes"
+    holes: int = 2  # genus
+    hole_ratio: Optional[float] = None  # hole radius / disk radius; null: the library's default for `holes`
+    ring_ratio: Optional[float] = None  # radius of the circle the holes sit on / disk radius
+
+
+@dataclass
+class StarConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["star"])
+    shape: str = "star"
+    points: int = 5
+    inner_ratio: float = 0.45  # inner / outer radius
+
+
+@dataclass
+class HeartConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["heart"])
+    shape: str = "heart"
+
+
+@dataclass
+class RectangleConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["rectangle"])
+    shape: str = "rectangle"
+
+
+@dataclass
+class TextConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["text"])
+    shape: str = "text"
+    string: str = "MPM"
+    font: Optional[str] = None  # a TrueType/OpenType path; null: the first font found
+    size: List[float] = field(default_factory=lambda: [0.8, 0.3])
+
+
+@dataclass
+class ImageConfig(RegionConfig):
+    _target_: str = target_name(registry.SHAPES["image"])
+    shape: str = "image"
+    path: str = MISSING  # a PNG/JPEG/GIF (~ is expanded)
+    threshold: float = 0.5
+    invert: bool = False
+    mode: str = "auto"  # which channel is the mask: auto, alpha, luminance
+
+
+@dataclass
+class ParticleFileConfig:
+    """A body that is a particle set: an npz written by mpmtorch (e.g. a previous run's final.npz). scene.body only."""
+
+    _target_: str = target_name(registry.PARTICLE_SETS["file"])
+    shape: str = "file"
+    path: str = MISSING  # ~ is expanded
+
+
+REGION_SCHEMAS = {cls.shape: cls for cls in (DiskConfig, RingConfig, HolesConfig, StarConfig, HeartConfig,
+                                             RectangleConfig, TextConfig, ImageConfig)}
+BODY_SCHEMAS = {**REGION_SCHEMAS, "file": ParticleFileConfig}
+assert set(REGION_SCHEMAS) == set(registry.SHAPES), "a shape of registry.SHAPES has no schema"
+
+
+@dataclass
 class SceneConfig:
-    body: ShapeConfig = field(default_factory=ShapeConfig)
+    body: Any = MISSING  # a shape option (the `shape` group) placed here by the scene file
     ppc: float = 4.0  # particles per grid cell
     jitter: float = 0.0
     density: float = 1.0
@@ -54,24 +143,50 @@ class SceneConfig:
 class TargetConfig:
     """kind=region: the target is ``region`` sampled on the lattice. kind=body: the target is the body mapped
     one-to-one, x -> c + scale (x - c) + offset with c the centre of ``region``, which must then be the body's shape
-    (target=scaled_body interpolates every field of ``region`` from ``scene.body``); the position loss needs this
-    kind (report Fig. 3)."""
+    (target=scaled_body sets ``region: ${scene.body}``); the position loss needs this kind (report Fig. 3)."""
 
-    region: ShapeConfig = field(default_factory=lambda: ShapeConfig(shape="ring"))
+    region: Any = MISSING  # a shape option (the `shape` group) placed here by the target file
     ppc: float = 4.0
     kind: str = "region"
     scale: float = 1.0  # kind=body
     offset: List[float] = field(default_factory=lambda: [0.0, 0.0])  # kind=body, world units
 
 
+# --------------------------------------------------------------------------------------------------------- materials
+
+
 @dataclass
 class MaterialConfig:
-    kind: str = "fixed_corotated"
+    """A built-in material: ``_target_`` its class. E and nu are per-particle (they go to the particles, not to the
+    class); every other key is an argument of the class."""
+
+    _target_: str = MISSING
     E: float = 100.0
     nu: float = 0.3
-    theta_c: float = 2.5e-2  # snow
-    theta_s: float = 7.5e-3
-    hardening: float = 10.0
+
+
+# Keys of a material option the particles take; the rest are constructor arguments.
+PARTICLE_KEYS = ("E", "nu")
+
+
+def _material_schema(name: str, cls: type) -> type:
+    """A schema for material ``cls``: MaterialConfig plus one field per constructor argument (its type and default
+    read off the signature), so a new library material is configurable without a hand-written schema."""
+    hints = typing.get_type_hints(cls.__init__) if "__init__" in vars(cls) else {}
+    extra = []
+    for p in list(inspect.signature(cls.__init__).parameters.values())[1:] if "__init__" in vars(cls) else []:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or p.default is inspect.Parameter.empty:
+            continue
+        extra.append((p.name, hints.get(p.name, Any), field(default=p.default)))
+    return dataclasses.make_dataclass(f"{cls.__name__}Config",
+                                      [("_target_", str, field(default=target_name(cls)))] + extra,
+                                      bases=(MaterialConfig,), namespace={"__module__": __name__})
+
+
+MATERIAL_SCHEMAS = {name: _material_schema(name, cls) for name, cls in registry.materials().items()}
+
+
+# ------------------------------------------------------------------------------------------------------- simulation
 
 
 @dataclass
@@ -94,36 +209,107 @@ class SimConfig:
 
 @dataclass
 class ControlConfig:
+    """The F control: a partial of ``_target_`` completed at run time with the horizon, particle count and dtype
+    (``every(stride, steps, n, mode, dtype, device, requires_grad)``)."""
+
+    _target_: str = registry.F_CONTROL_TARGET
+    _partial_: bool = True
     mode: str = "add"
     stride: int = 10
 
 
+# ------------------------------------------------------------------------------------------------------------ losses
+
+
+@dataclass
+class TermConfig:
+    """One loss term: a partial of ``_target_`` completed at run time with what it needs of (target_x, target_mass,
+    grid, mass, order, backend); ``weight`` 0 leaves it out (it then costs nothing)."""
+
+    _target_: str = MISSING
+    _partial_: bool = True
+    weight: float = 0.0
+
+
+@dataclass
+class GridMassTermConfig(TermConfig):
+    _target_: str = target_name(registry.loss_terms()["grid_mass"])
+    weight: float = 1.0
+    penalty: float = 1.0  # weight of nodes where the target is empty (report §7.2); 1: no penalty grid
+    normalize: bool = True
+    target_refine: int = 1  # compare on the simulation grid refined this many times (report §6.2); an app key
+
+
+@dataclass
+class PositionTermConfig(TermConfig):
+    _target_: str = target_name(registry.loss_terms()["position"])
+
+
+@dataclass
+class VelocityTermConfig(TermConfig):
+    _target_: str = target_name(registry.loss_terms()["velocity"])
+
+
+@dataclass
+class DeformationTermConfig(TermConfig):
+    _target_: str = target_name(registry.loss_terms()["deformation"])
+
+
+# Keys of a loss term the app reads itself; the rest are constructor arguments.
+TERM_APP_KEYS = ("weight", "target_refine")
+
+
 @dataclass
 class LossConfig:
-    grid_mass: float = 1.0
-    penalty: float = 1.0
-    target_refine: int = 1
-    position: float = 0.0
-    velocity: float = 0.0
-    deformation: float = 0.0
+    """The loss terms by name (registry.loss_terms()); the total is the weighted sum of those with weight > 0."""
+
+    grid_mass: GridMassTermConfig = field(default_factory=GridMassTermConfig)
+    position: PositionTermConfig = field(default_factory=PositionTermConfig)
+    velocity: VelocityTermConfig = field(default_factory=VelocityTermConfig)
+    deformation: DeformationTermConfig = field(default_factory=DeformationTermConfig)
+
+
+assert {f.name for f in dataclasses.fields(LossConfig)} == set(registry.loss_terms()), "a loss term has no schema"
+
+
+# -------------------------------------------------------------------------------------------------------- optimizers
 
 
 @dataclass
-class OptimConfig:
-    algorithm: str = "algorithm1"
+class SolverConfig:
+    _target_: str = MISSING
+    algorithm: str = MISSING  # the option's name in registry.solvers(); an app key (hparams, tables)
     max_iterations: int = 10
     tol: float = 1e-3
     on_nonfinite: str = "skip"
-    # algorithm1
+
+
+@dataclass
+class Algorithm1Config(SolverConfig):
+    _target_: str = target_name(registry.solvers()["algorithm1"])
+    algorithm: str = "algorithm1"
     step_size: float = 0.5
     normalized: bool = True
     shrink: float = 0.5
     max_trials: int = 8
     armijo: float = 1e-4
-    # adam / lbfgs
+
+
+@dataclass
+class JointConfig(SolverConfig):
+    _target_: str = target_name(registry.solvers()[registry.JOINT_KINDS[0]])
+    algorithm: str = registry.JOINT_KINDS[0]
+    kind: str = "${.algorithm}"  # the torch optimizer: follows `algorithm`
     lr: float = 0.05
     patience: int = 5
     clip_grad_norm: Optional[float] = None
+    lbfgs_history: int = 10
+    lbfgs_max_eval: int = 20
+
+
+SOLVER_SCHEMAS = {name: Algorithm1Config if name == "algorithm1" else JointConfig for name in registry.solvers()}
+# Keys of an optim option the app reads itself; the rest are constructor arguments.
+SOLVER_APP_KEYS = ("algorithm",)
 
 
 @dataclass
@@ -141,11 +327,11 @@ class LoggingConfig:
 class MorphConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     target: TargetConfig = field(default_factory=TargetConfig)
-    material: MaterialConfig = field(default_factory=MaterialConfig)
+    material: Any = MISSING  # a material option (schema/material/<name>)
     sim: SimConfig = field(default_factory=SimConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
+    optim: Any = MISSING  # an optim option (schema/optim/<name>)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     run_name: str = "morph"
     output_root: str = "outputs"
@@ -154,14 +340,14 @@ class MorphConfig:
     overwrite: bool = False
     chain: int = 1  # extend the animation: optimize this many times, each from the previous final state
     init_from: Optional[str] = None  # a previous run directory whose final state starts this one
-    # Overrides of `target` for chained optimizations 2, 3, ... (each a ShapeConfig); empty: the same target.
+    # Overrides of `target.region` for chained optimizations 2, 3, ... (keys of its shape); empty: the same target.
     chain_targets: List[Any] = field(default_factory=list)
 
 
 @dataclass
 class SimulateConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
-    material: MaterialConfig = field(default_factory=MaterialConfig)
+    material: Any = MISSING
     sim: SimConfig = field(default_factory=SimConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -173,26 +359,68 @@ class SimulateConfig:
     overwrite: bool = False
 
 
+# -------------------------------------------------------------------------------------------------------- validation
+
+
 def _check(cond: bool, key: str, msg: str) -> None:
     if not cond:
         raise ConfigError(f"config key '{key}': {msg}")
 
 
-def validate_shape(s, key: str) -> None:
-    _check(s.shape in SHAPES, f"{key}.shape", f"must be one of {list(SHAPES)}, got {s.shape!r}")
+def check_keys(node, key: str = "") -> None:
+    """Refuse keys a node's schema does not have (Hydra lets ``+key=value`` add them to a structured config) and
+    mandatory values left unset (``???``), naming the key."""
+    if isinstance(node, DictConfig):
+        schema = OmegaConf.get_type(node)
+        if dataclasses.is_dataclass(schema):
+            known = [f.name for f in dataclasses.fields(schema)]
+            for k in node.keys():
+                _check(k in known, f"{key}.{k}".lstrip("."), f"is not a key of {schema.__name__} (keys: "
+                       f"{', '.join(known)}); was it added with '+'?")
+        for k in node.keys():
+            sub = f"{key}.{k}".lstrip(".")
+            _check(not OmegaConf.is_missing(node, k), sub, "must be given (it is ??? in the config)")
+            if not OmegaConf.is_interpolation(node, k):
+                check_keys(node._get_node(k), sub)
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            if not OmegaConf.is_interpolation(node, i) and not OmegaConf.is_missing(node, i):
+                check_keys(node._get_node(i), f"{key}[{i}]")
+
+
+def _target_of(node) -> str:
+    return str(node.get("_target_", ""))
+
+
+def validate_shape(s, key: str, body: bool = False) -> None:
+    """Range checks of a shape option; ``body`` allows a particle file (shape=file)."""
+    kinds = BODY_SCHEMAS if body else REGION_SCHEMAS
+    name = s.get("shape")
+    _check(name in kinds, f"{key}.shape", f"must be one of {list(kinds)}, got {name!r}"
+           + ("" if body or name != "file" else " (a particle file is a body, not a region)"))
+    factory = {**registry.SHAPES, **registry.PARTICLE_SETS}[name]
+    known = {target_name(f) for f in {**registry.SHAPES, **registry.PARTICLE_SETS}.values()}
+    # A user's own factory is welcome; a built-in one must be the shape the name says.
+    _check(_target_of(s) not in known or _target_of(s) == target_name(factory), f"{key}.shape",
+           f"is {name!r} but _target_ is {_target_of(s)}; choose the shape with shape@{key}={name}")
+    if name == "file":
+        return
     _check(len(s.center) == 2 and len(s.size) == 2, key, "center and size need 2 entries each")
     _check(all(v > 0 for v in s.size), f"{key}.size", f"must be positive, got {list(s.size)}")
-    _check(s.holes >= 0, f"{key}.holes", "must be >= 0")
-    _check(0 < s.inner_ratio < 1, f"{key}.inner_ratio", "must be in (0, 1)")
-    _check(s.points >= 3, f"{key}.points", "must be >= 3")
-    _check(s.shape != "image" or bool(s.image), f"{key}.image", "shape=image needs an image path")
-    _check(s.shape != "file" or bool(s.file), f"{key}.file", "shape=file needs an npz path")
-    _check(0 <= s.threshold <= 1, f"{key}.threshold", "must be in [0, 1]")
     _check(s.split_gap >= 0, f"{key}.split_gap", f"must be >= 0, got {s.split_gap}")
-    _check(s.split_gap == 0 or s.shape != "file", f"{key}.split_gap", "cannot split a shape=file particle set")
+    if "holes" in s:
+        _check(s.holes >= 0, f"{key}.holes", "must be >= 0")
+    if "inner_ratio" in s:
+        _check(0 < s.inner_ratio < 1, f"{key}.inner_ratio", "must be in (0, 1)")
+    if "points" in s:
+        _check(s.points >= 3, f"{key}.points", "must be >= 3")
+    if "threshold" in s:
+        _check(0 <= s.threshold <= 1, f"{key}.threshold", "must be in [0, 1]")
 
 
 def validate_common(cfg) -> None:
+    """Unknown keys, unset values and range checks of what morph and simulate share (after Hydra's type checks)."""
+    check_keys(cfg)
     sim, mat = cfg.sim, cfg.material
     _check(sim.n_cells >= 8, "sim.n_cells", f"must be >= 8, got {sim.n_cells}")
     _check(sim.steps >= 1, "sim.steps", f"must be >= 1, got {sim.steps}")
@@ -200,31 +428,44 @@ def validate_common(cfg) -> None:
     _check(0 < sim.cfl <= 1, "sim.cfl", f"must be in (0, 1], got {sim.cfl}")
     _check(len(sim.gravity) == 2, "sim.gravity", "needs 2 entries")
     _check(sim.drag >= 0, "sim.drag", "must be >= 0")
-    _check(sim.walls in ("none", "slip", "sticky"), "sim.walls", f"must be none, slip or sticky, got {sim.walls!r}")
+    _check(sim.walls in WALLS, "sim.walls", f"must be one of {list(WALLS)}, got {sim.walls!r}")
     _check(0 <= sim.wall_band <= sim.n_cells // 4, "sim.wall_band", "must be in [0, n_cells / 4]")
     _check(sim.order in (2, 3), "sim.order", f"must be 2 or 3, got {sim.order}")
-    _check(sim.backend in ("compiled", "reference"), "sim.backend", f"must be compiled or reference, got {sim.backend!r}")
-    _check(sim.dtype in ("float32", "float64"), "sim.dtype", f"must be float32 or float64, got {sim.dtype!r}")
-    _check(sim.out_of_domain in ("clamp", "error"), "sim.out_of_domain", "must be clamp or error")
+    _check(sim.backend in BACKENDS, "sim.backend", f"must be one of {list(BACKENDS)}, got {sim.backend!r}")
+    _check(sim.dtype in DTYPES, "sim.dtype", f"must be one of {list(DTYPES)}, got {sim.dtype!r}")
+    _check(sim.out_of_domain in OUT_OF_DOMAIN, "sim.out_of_domain", f"must be one of {list(OUT_OF_DOMAIN)}")
     _check(sim.checkpoint_every >= 0, "sim.checkpoint_every", "must be >= 0")
     _check(sim.threads is None or sim.threads >= 1, "sim.threads", "must be >= 1 or null")
-    _check(mat.kind in MATERIALS, "material.kind", f"must be one of {list(MATERIALS)}, got {mat.kind!r}")
     _check(mat.E > 0, "material.E", f"must be positive, got {mat.E}")
     _check(-1 < mat.nu < 0.5, "material.nu", f"must be in (-1, 0.5), got {mat.nu}")
-    _check(cfg.control.mode in ("add", "multiply", "set"), "control.mode", "must be add, multiply or set")
+    if _target_of(mat) == target_name(registry.materials().get("snow", object)):
+        _check(0 < mat.theta_c < 1, "material.theta_c", f"must be in (0, 1), got {mat.theta_c}")
+        _check(mat.theta_s > 0, "material.theta_s", f"must be positive, got {mat.theta_s}")
+    _check(cfg.control.mode in registry.CONTROL_MODES, "control.mode",
+           f"must be one of {list(registry.CONTROL_MODES)}, got {cfg.control.mode!r}")
     _check(cfg.control.stride >= 1, "control.stride", f"must be >= 1, got {cfg.control.stride}")
     _check(cfg.scene.ppc > 0, "scene.ppc", "must be positive")
     _check(0 <= cfg.scene.jitter <= 1, "scene.jitter", "must be in [0, 1]")
     _check(cfg.scene.density > 0, "scene.density", "must be positive")
-    validate_shape(cfg.scene.body, "scene.body")
+    validate_shape(cfg.scene.body, "scene.body", body=True)
     lg = cfg.logging
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")
     _check(16 <= lg.render_px <= 2048, "logging.render_px", "must be in [16, 2048]")
 
 
+def chain_target(region, override, key: str):
+    """``override`` (a dict of shape keys) merged over the target region; an unknown key is a ConfigError."""
+    try:
+        return OmegaConf.merge(region, override)
+    except Exception as exc:  # omegaconf's ConfigKeyError / ValidationError: name the key in our terms
+        bad = getattr(exc, "key", None)
+        raise ConfigError(f"config key '{key}{'.' + str(bad) if bad is not None else ''}': "
+                          f"{str(exc).splitlines()[0]}") from None
+
+
 def validate(cfg) -> None:
-    """Range checks of a MorphConfig (after Hydra's type checks)."""
+    """Unknown keys, unset values and range checks of a MorphConfig (after Hydra's type checks)."""
     validate_common(cfg)
     validate_shape(cfg.target.region, "target.region")
     tg = cfg.target
@@ -239,23 +480,51 @@ def validate(cfg) -> None:
         _check(not cfg.chain_targets, "chain_targets", "chain_targets override target.region, which kind=body "
                "does not use")
     for i, override in enumerate(cfg.chain_targets):
-        validate_shape(OmegaConf.merge(tg.region, override), f"chain_targets[{i}]")
+        validate_shape(chain_target(tg.region, override, f"chain_targets[{i}]"), f"chain_targets[{i}]")
     ls = cfg.loss
-    _check(min(ls.grid_mass, ls.position, ls.velocity, ls.deformation) >= 0, "loss", "weights must be >= 0")
-    _check(ls.grid_mass + ls.position > 0, "loss", "needs grid_mass > 0 or position > 0")
-    _check(ls.penalty >= 0, "loss.penalty", "must be >= 0")
-    _check(1 <= ls.target_refine <= 8, "loss.target_refine", "must be an integer in [1, 8]")
+    weights = {name: ls[name].weight for name in ls}
+    for name, w in weights.items():
+        _check(w >= 0, f"loss.{name}.weight", f"must be >= 0, got {w}")
+    _check(weights["grid_mass"] + weights["position"] > 0, "loss", "needs grid_mass.weight > 0 or position.weight > 0")
+    _check(ls.grid_mass.penalty >= 0, "loss.grid_mass.penalty", "must be >= 0")
+    _check(1 <= ls.grid_mass.target_refine <= 8, "loss.grid_mass.target_refine", "must be an integer in [1, 8]")
     op = cfg.optim
-    _check(op.algorithm in ALGORITHMS, "optim.algorithm", f"must be one of {list(ALGORITHMS)}, got {op.algorithm!r}")
+    solvers = registry.solvers()
+    _check(op.algorithm in solvers, "optim.algorithm", f"must be one of {list(solvers)}, got {op.algorithm!r}")
+    # A user's own solver is welcome; a built-in one must be the solver the name says.
+    builtin = {target_name(c) for c in solvers.values()}
+    _check(_target_of(op) not in builtin or _target_of(op) == target_name(solvers[op.algorithm]), "optim.algorithm",
+           f"is {op.algorithm!r} but _target_ is {_target_of(op)}; choose the solver with optim={op.algorithm}")
+    if "kind" in op:
+        _check(op.kind == op.algorithm, "optim.kind", f"follows optim.algorithm ({op.algorithm!r}); choose the "
+               f"optimizer with optim={op.kind}, got {op.kind!r}")
     _check(op.max_iterations >= 0, "optim.max_iterations", "must be >= 0")
     _check(op.tol >= 0, "optim.tol", "must be >= 0")
-    _check(op.on_nonfinite in ("skip", "stop"), "optim.on_nonfinite", "must be skip or stop")
-    _check(op.step_size > 0, "optim.step_size", f"must be positive, got {op.step_size}")
-    _check(0 < op.shrink < 1, "optim.shrink", "must be in (0, 1)")
-    _check(op.max_trials >= 1, "optim.max_trials", "must be >= 1")
-    _check(op.lr > 0, "optim.lr", f"must be positive, got {op.lr}")
+    _check(op.on_nonfinite in NONFINITE, "optim.on_nonfinite", f"must be one of {list(NONFINITE)}")
+    if "step_size" in op:
+        _check(op.step_size > 0, "optim.step_size", f"must be positive, got {op.step_size}")
+        _check(0 < op.shrink < 1, "optim.shrink", "must be in (0, 1)")
+        _check(op.max_trials >= 1, "optim.max_trials", "must be >= 1")
+    if "lr" in op:
+        _check(op.lr > 0, "optim.lr", f"must be positive, got {op.lr}")
+        _check(op.patience >= 1, "optim.patience", "must be >= 1")
     _check(cfg.chain >= 1, "chain", f"must be >= 1, got {cfg.chain}")
     _check(not (cfg.resume and cfg.overwrite), "resume", "resume=true and overwrite=true contradict each other")
+
+
+# The marker of the config layout: run directories whose config_resolved.yaml names no material `_target_` were
+# written before configs instantiated their objects, and their checkpoints' fingerprints hash that older layout.
+def check_resumable(out_dir: str) -> None:
+    """Refuse to resume a run directory written under the config layout before ``_target_`` (its checkpoints'
+    fingerprints hash keys this version no longer has), with a message that says what to do."""
+    path = os.path.join(out_dir, "config_resolved.yaml")
+    if not os.path.exists(path):
+        return
+    old = OmegaConf.load(path)
+    if OmegaConf.select(old, "material._target_") is None:
+        raise ConfigError(f"config key 'resume': {out_dir} was written by an mpmtorch whose configs had no "
+                          f"_target_ (material.kind, optim.algorithm, loss.penalty, ...); its checkpoints cannot "
+                          f"resume under this layout. Rerun it with overwrite=true, or under another run_name")
 
 
 def register_configs() -> None:
@@ -265,3 +534,9 @@ def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="morph_schema", node=MorphConfig)
     cs.store(name="simulate_schema", node=SimulateConfig)
+    for name, schema in BODY_SCHEMAS.items():
+        cs.store(group="schema/shape", name=name, node=schema)
+    for name, schema in MATERIAL_SCHEMAS.items():
+        cs.store(group="schema/material", name=name, node=schema)
+    cs.store(group="schema/optim", name="algorithm1", node=Algorithm1Config)
+    cs.store(group="schema/optim", name="joint", node=JointConfig)

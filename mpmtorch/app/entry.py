@@ -1,4 +1,5 @@
-"""The one way the console scripts start: register the typed configs, let Hydra compose, run, report.
+"""The one way the console scripts start: register the typed configs (one schema per option), let Hydra compose, run,
+report.
 
 Bad input (a config value, a checkpoint, a file) ends the process with a one-line message instead of a traceback.
 """
@@ -16,6 +17,7 @@ def hydra_main(prog: str, config_name: str, run: Callable[[DictConfig, str], dic
                summary: Callable[[dict, str], str]) -> None:
     import hydra
     from hydra.core.hydra_config import HydraConfig
+    from hydra.errors import InstantiationException
 
     register_configs()
 
@@ -24,7 +26,9 @@ def hydra_main(prog: str, config_name: str, run: Callable[[DictConfig, str], dic
         out_dir = HydraConfig.get().runtime.output_dir
         try:
             metrics = run(cfg, out_dir)
-        except (ValueError, FileNotFoundError) as exc:  # ConfigError, CheckpointError, RunDirectoryError included
+        # ConfigError, CheckpointError, RunDirectoryError included; InstantiationException: a `_target_` that does not
+        # import or whose arguments do not fit it.
+        except (ValueError, FileNotFoundError, InstantiationException) as exc:
             raise SystemExit(f"{prog}: {exc}") from None
         print(f"{prog}: {summary(metrics, out_dir)}")
         return metrics.get("loss")

@@ -24,7 +24,7 @@ from ..control.solvers import ControlProblem
 from ..shapes.pointcloud_io import load_particles
 from . import build
 from . import pictures
-from .config import ConfigError, validate
+from .config import ConfigError, check_resumable, validate
 from .entry import hydra_main
 from .outputs import guard_run_dir, save_controls, save_state, write_json
 from .tensorboard import TensorBoardLogger
@@ -55,6 +55,8 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
     validate(cfg)
     os.makedirs(out_dir, exist_ok=True)
     guard_run_dir(out_dir, cfg.resume, cfg.overwrite)
+    if cfg.resume:
+        check_resumable(out_dir)
     if cfg.sim.threads:
         torch.set_num_threads(int(cfg.sim.threads))
     torch.manual_seed(int(cfg.seed))
@@ -113,14 +115,14 @@ def _to_dtype(p, dtype):
 def _hparams(cfg) -> dict:
     return {"algorithm": cfg.optim.algorithm, "mode": cfg.control.mode, "stride": cfg.control.stride,
             "n_cells": cfg.sim.n_cells, "steps": cfg.sim.steps, "order": cfg.sim.order, "dtype": cfg.sim.dtype,
-            "E": cfg.material.E, "nu": cfg.material.nu, "penalty": cfg.loss.penalty, "scene": cfg.scene.body.shape,
-            "target": cfg.target.region.shape, "chain": cfg.chain}
+            "E": cfg.material.E, "nu": cfg.material.nu, "penalty": cfg.loss.grid_mass.penalty,
+            "scene": cfg.scene.body.shape, "target": cfg.target.region.shape, "chain": cfg.chain}
 
 
 def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body) -> dict:
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
-    if cfg.loss.position > 0 and target_x.shape != particles.x.shape:
+    if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
         raise ConfigError(f"config key 'loss.position': a position loss needs a one-to-one target, but target "
                           f"{target_cfg.region.shape!r} has {target_x.shape[0]} points for {particles.n} particles; "
                           f"set target.kind=body (e.g. target=scaled_body)")

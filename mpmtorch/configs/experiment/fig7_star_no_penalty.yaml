@@ -1,6 +1,6 @@
 # @package _global_
 # python3 -m mpmtorch.app.morph experiment=fig7_star_no_penalty
-# Report Fig. 7 / §7.2: the penalty grid off (loss.penalty=1).
+# Report Fig. 7 / §7.2: the penalty grid off (loss.grid_mass.penalty=1).
 # The disk holds 1.65x the star's mass: the excess spreads thin around the star; compare fig7_star_penalty.
 # full quality: sim=medium optim.max_iterations=100
 defaults:

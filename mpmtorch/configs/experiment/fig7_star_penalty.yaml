@@ -1,6 +1,6 @@
 # @package _global_
 # python3 -m mpmtorch.app.morph experiment=fig7_star_penalty
-# Report Fig. 7 / §7.2: the penalty grid on (loss.penalty=10: nodes where the target is empty weigh 10x).
+# Report Fig. 7 / §7.2: the penalty grid on (loss.grid_mass.penalty=10: nodes where the target is empty weigh 10x).
 # The disk holds 1.65x the star's mass: the excess is packed into the star instead of spread around it;
 # compare fig7_star_no_penalty.
 # full quality: sim=medium optim.max_iterations=100

@@ -1,3 +1,6 @@
-kind: fluid
-E: 100.0
-nu: 0.3
+defaults:
+  - /schema/material/fluid@_here_
+  - _self_
+_target_: mpmtorch.physics.materials.Fluid
+E: 100.0  # per particle (Young's modulus)
+nu: 0.3   # per particle (Poisson ratio)

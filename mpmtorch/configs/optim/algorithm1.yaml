@@ -1,3 +1,8 @@
+# The report's Algorithm 1: per control step, gradient descent with a backtracking (Armijo) line search.
+defaults:
+  - /schema/optim/algorithm1@_here_
+  - _self_
+_target_: mpmtorch.control.solvers.Algorithm1
 algorithm: algorithm1
 max_iterations: 10
 step_size: 0.5

@@ -1,6 +1,8 @@
 # A disk with two holes (genus 2).
+defaults:
+  - /shape@body: holes
+  - _self_
 body:
-  shape: holes
   holes: 2
   center: [0.5, 0.5]
   size: [0.5, 0.5]

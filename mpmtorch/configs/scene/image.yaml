@@ -1,7 +1,8 @@
-# A body drawn as an image: pass scene.body.image=/path/to/picture.png
+# A body drawn as an image: pass scene.body.path=/path/to/picture.png
+defaults:
+  - /shape@body: image
+  - _self_
 body:
-  shape: image
-  image: ???
   center: [0.5, 0.5]
   size: [0.5, 0.5]
 ppc: 4

@@ -1,4 +1,6 @@
+defaults:
+  - /shape@region: heart
+  - _self_
 region:
-  shape: heart
   center: [0.5, 0.5]
   size: [0.45, 0.45]

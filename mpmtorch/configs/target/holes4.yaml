@@ -1,5 +1,7 @@
+defaults:
+  - /shape@region: holes
+  - _self_
 region:
-  shape: holes
   holes: 4
   center: [0.5, 0.5]
   size: [0.5, 0.5]

@@ -1,0 +1,80 @@
+"""What the command-line apps can build, read off the library: materials, shapes, solvers, loss terms, control modes.
+
+Each table maps the name a config uses (``material=snow``, ``shape@scene.body=star``, ``optim=adam``, the loss term
+keys) to the library class or factory its option file names with ``_target_``. The config schemas
+(:mod:`mpmtorch.app.config`) and the tests take their lists of kinds from here, so a kind is named once.
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+from typing import Callable
+
+from ..control import controls as _controls
+from ..control import losses as _losses
+from ..control.solvers import Algorithm1, JointOptimizer
+from ..physics.materials import Material
+from ..shapes import primitives as _shp
+from ..shapes.images import image_shape
+from ..shapes.pointcloud_io import load_particles
+
+# The F control every option of the `control` group builds (a partial: the horizon and particle count come at run
+# time). The F-control protocol of mpmtorch.control replaces this name with mpmtorch.control.FControl.every.
+F_CONTROL_TARGET = "mpmtorch.control.ControlSchedule.every"
+
+
+def target_name(obj: Callable) -> str:
+    """The dotted path ``hydra.utils.instantiate`` resolves to ``obj`` (``mpmtorch.physics.materials.Snow``)."""
+    return f"{obj.__module__}.{obj.__qualname__}"
+
+
+def _snake(name: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def _subclasses(cls: type) -> list[type]:
+    out = []
+    for sub in cls.__subclasses__():
+        out.append(sub)
+        out.extend(_subclasses(sub))
+    return out
+
+
+def materials() -> dict[str, type]:
+    """The built-in materials (those with a compiled stress kernel), by snake-case class name: ``fixed_corotated``,
+    ``neo_hookean``, ``fluid``, ``snow``. A torch-defined stress (``TorchStress``) needs a callable, not a config."""
+    return {_snake(c.__name__): c for c in _subclasses(Material)
+            if c.kernel_id is not None and c.__module__ == Material.__module__}
+
+
+# Regions of the plane (factories returning a Shape); `holes` is the disk with holes of the report's genus scenes.
+SHAPES: dict[str, Callable] = {
+    "disk": _shp.disk,
+    "ring": _shp.ring,
+    "holes": _shp.disk_with_holes,
+    "star": _shp.star,
+    "heart": _shp.heart,
+    "rectangle": _shp.rectangle,
+    "text": _shp.text,
+    "image": image_shape,
+}
+# Bodies that are a particle set rather than a region (scene.body only).
+PARTICLE_SETS: dict[str, Callable] = {"file": load_particles}
+
+
+JOINT_KINDS = JointOptimizer.KINDS
+
+
+def solvers() -> dict[str, type]:
+    """``algorithm1`` (the report's Algorithm 1) and one joint optimizer per torch optimizer JointOptimizer knows."""
+    return {"algorithm1": Algorithm1, **{kind: JointOptimizer for kind in JOINT_KINDS}}
+
+
+def loss_terms() -> dict[str, type]:
+    """The loss terms of mpmtorch.control.losses, by their ``name`` (the key a term has in the ``loss`` group)."""
+    return {obj.name: obj for _, obj in inspect.getmembers(_losses, inspect.isclass)
+            if obj.__module__ == _losses.__name__ and isinstance(getattr(obj, "name", None), str)}
+
+
+CONTROL_MODES = _controls.CONTROL_MODES
