@@ -133,7 +133,8 @@ def test_every_shape_composes_and_instantiates_as_body_and_target(option, packag
 def test_every_kind_of_the_library_has_a_schema_and_an_option():
     """The kinds come from the library (registry); each has its schema and its option file naming its _target_."""
     def targets(group):
-        return {o: OmegaConf.load(os.path.join(CONFIG_DIR, group, f"{o}.yaml")).get("_target_") for o in _options(group)}
+        return {o: OmegaConf.load(os.path.join(CONFIG_DIR, group, f"{o}.yaml")).get("_target_")
+                for o in _options(group)}
 
     assert set(MATERIAL_SCHEMAS) == set(registry.materials()) == set(_options("material"))
     for name, cls in registry.materials().items():
@@ -333,11 +334,13 @@ def test_resume_refuses_a_run_directory_of_the_old_config_layout(tmp_path):
     run_morph(_compose(over + ["overwrite=true"]), out)  # what the message says works
 
 
-def test_resume_refuses_a_mismatched_checkpoint(tmp_path):
+@pytest.mark.parametrize("change", ["material.E=50", "material=neo_hookean", "shape@target.region=star"])
+def test_resume_refuses_a_mismatched_checkpoint(tmp_path, change):
+    """A changed value, or another option (another _target_ with the same values), is another problem."""
     out = str(tmp_path / "run")
     run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false"]), out)
     with pytest.raises(CheckpointError, match="different problem"):
-        run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false", "material.E=50",
+        run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false", change,
                                    "resume=true"]), out)
 
 

@@ -1,7 +1,7 @@
 """Building the layers' objects from a config: shapes, particles, simulator, losses, controls, solver.
 
-Each object is ``hydra.utils.instantiate`` of its option's ``_target_`` (a partial completed here where it needs run-time
-arguments: the particle count, horizon, dtype, target point cloud), less the keys the app reads itself.
+Each object is ``hydra.utils.instantiate`` of its option's ``_target_`` (a partial completed here where it needs
+run-time arguments: the particle count, horizon, dtype, target point cloud), less the keys the app reads itself.
 """
 
 from __future__ import annotations
