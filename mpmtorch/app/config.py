@@ -169,12 +169,13 @@ class MaterialConfig:
 PARTICLE_KEYS = ("E", "nu")
 
 
-def _material_schema(name: str, cls: type) -> type:
+def _material_schema(cls: type) -> type:
     """A schema for material ``cls``: MaterialConfig plus one field per constructor argument (its type and default
     read off the signature), so a new library material is configurable without a hand-written schema."""
-    hints = typing.get_type_hints(cls.__init__) if "__init__" in vars(cls) else {}
+    own_init = "__init__" in vars(cls)  # the others take nn.Module's (*args, **kwargs): no arguments of their own
+    hints = typing.get_type_hints(cls.__init__) if own_init else {}
     extra = []
-    for p in list(inspect.signature(cls.__init__).parameters.values())[1:] if "__init__" in vars(cls) else []:
+    for p in list(inspect.signature(cls.__init__).parameters.values())[1:] if own_init else []:
         if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or p.default is inspect.Parameter.empty:
             continue
         extra.append((p.name, hints.get(p.name, Any), field(default=p.default)))
@@ -183,7 +184,7 @@ def _material_schema(name: str, cls: type) -> type:
                                       bases=(MaterialConfig,), namespace={"__module__": __name__})
 
 
-MATERIAL_SCHEMAS = {name: _material_schema(name, cls) for name, cls in registry.materials().items()}
+MATERIAL_SCHEMAS = {name: _material_schema(cls) for name, cls in registry.materials().items()}
 
 
 # ------------------------------------------------------------------------------------------------------- simulation
