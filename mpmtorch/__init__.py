@@ -11,7 +11,15 @@ if _extension.load():
 
     _ops.register()
 
-from .control.controls import CONTROL_MODES, ControlSchedule, apply_control  # noqa: E402
+from .control import (  # noqa: E402
+    CONTROL_MODES,
+    Control,
+    ControlSchedule,
+    Controls,
+    FControl,
+    MaterialControl,
+    apply_control,
+)
 from .physics.grid import Grid, Wall, Walls  # noqa: E402
 from .physics.materials import (  # noqa: E402
     FixedCorotated,
@@ -30,8 +38,8 @@ from .physics.stability import NonFiniteError, OutOfDomainError, SimulationError
 __version__ = "0.1.0"
 
 __all__ = [
-    "BACKENDS", "CONTROL_MODES", "Body", "ControlSchedule", "FixedCorotated", "Fluid", "Grid", "Material",
-    "NeoHookean", "NonFiniteError", "OutOfDomainError", "Particles", "Rollout", "SimulationError", "Simulator",
-    "Snow", "StabilityWarning", "State", "TorchStress", "Wall", "Walls", "apply_control", "cfl_dt", "g2p",
-    "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "substep",
+    "BACKENDS", "CONTROL_MODES", "Body", "Control", "ControlSchedule", "Controls", "FControl", "FixedCorotated",
+    "Fluid", "Grid", "Material", "MaterialControl", "NeoHookean", "NonFiniteError", "OutOfDomainError", "Particles",
+    "Rollout", "SimulationError", "Simulator", "Snow", "StabilityWarning", "State", "TorchStress", "Wall", "Walls",
+    "apply_control", "cfl_dt", "g2p", "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "substep",
 ]

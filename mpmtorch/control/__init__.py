@@ -1,5 +1,6 @@
-"""Control layer: controls, losses, solvers and checkpoints; usable from Python without Hydra."""
+"""Control layer: controls (one protocol for every kind), losses, solvers and checkpoints; usable without Hydra."""
 
-from .controls import CONTROL_MODES, ControlSchedule, apply_control
+from .controls import CONTROL_MODES, Control, ControlSchedule, Controls, FControl, apply_control
+from .material_control import MaterialControl
 
-__all__ = ["CONTROL_MODES", "ControlSchedule", "apply_control"]
+__all__ = ["CONTROL_MODES", "Control", "ControlSchedule", "Controls", "FControl", "MaterialControl", "apply_control"]

@@ -1,14 +1,24 @@
-"""Deformation-gradient controls applied at chosen steps (the report's spacetime control).
+"""Controls: what a spacetime control problem optimizes, and how it acts on a simulation at its steps.
 
-Modes, per particle p at control step t (applied to F at the start of step t, before its stress is computed):
+One protocol, :class:`Control`, for every kind. A control owns tensors to optimize at each of its control steps and
+acts at the start of a step on the state and the body's per-particle constants (the physics layer's
+``StepControl``: ``act(step, state, body) -> (state, body)``). Solvers, checkpoints and the app only use the
+protocol, so a new kind (material parameters, mass, colour, ...) is one subclass in one file.
+
+:class:`FControl` -- deformation-gradient controls, per particle p at control step t (applied to F at the start of
+step t, before its stress is computed):
   add       F <- F + U        (the authors' code; U = 0 is a no-op)
   multiply  F <- U F          (U = I is a no-op)
   set       F <- U            (the report's Fig. 2)
+``ControlSchedule`` is its former name.
+
+:class:`Controls` -- several controls used together (e.g. an F control and a material control); itself a Control.
 """
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping, Optional
+import bisect
+from typing import Iterable, Mapping, Optional, Sequence
 
 import torch
 
@@ -37,23 +47,111 @@ def neutral_control(n: int, mode: str, dtype=torch.float64, device=None, F: Opti
     raise ValueError(f"neutral_control: mode must be one of {CONTROL_MODES}, got {mode!r}")
 
 
-class ControlSchedule:
-    """Controls keyed by the step at which they act: ``{step: U [N, 2, 2]}`` in one mode."""
+class Control:
+    """The control protocol (subclass it; a subclass registers itself under its ``kind``).
+
+    Attributes / methods a kind defines:
+      kind                      class attribute: the name its state_dict carries ('F', 'material', ...)
+      name                      the key of this control in a :class:`Controls` collection (default: kind)
+      steps                     sorted control steps it acts on
+      parameters_at(step)       the tensors to optimize at that step ([] where it does not act)
+      act(step, state, body)    -> (state, body): act at the start of ``step`` (a no-op elsewhere)
+      neutral(step)             the values of parameters_at(step) that make act a no-op
+      state_dict()              plain tensors / numbers / strings only (loadable with weights_only=True), with
+                                'kind'; ``from_state_dict(sd)`` (classmethod) rebuilds the control from it
+      load_state_dict(sd)       copy the values of a state_dict into this control's tensors in place (the same
+                                steps and shapes, else ValueError)
+    """
+
+    kind: str = ""
+    kinds: dict = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.kind:
+            Control.kinds[cls.kind] = cls
+
+    @property
+    def name(self) -> str:
+        return self.kind
+
+    @property
+    def steps(self) -> list[int]:
+        raise NotImplementedError
+
+    def parameters_at(self, step: int) -> list[torch.Tensor]:
+        raise NotImplementedError
+
+    def parameters(self) -> list[torch.Tensor]:
+        """Every tensor to optimize, in step order."""
+        return [p for t in self.steps for p in self.parameters_at(t)]
+
+    def act(self, step: int, state, body):
+        raise NotImplementedError
+
+    def neutral(self, step: int) -> list[torch.Tensor]:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        raise NotImplementedError
+
+    def load_state_dict(self, sd: Mapping) -> None:
+        raise NotImplementedError
+
+    @classmethod
+    def from_state_dict(cls, sd: Mapping) -> "Control":
+        """Rebuild a control of any registered kind from its state_dict."""
+        kind = sd.get("kind") if isinstance(sd, Mapping) else None
+        if cls is Control:
+            if kind not in Control.kinds:
+                raise ValueError(f"Control.from_state_dict: unknown control kind {kind!r} (known: "
+                                 f"{sorted(Control.kinds)}); import the module that defines it first")
+            return Control.kinds[kind].from_state_dict(sd)
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        """A short label for logs and metrics."""
+        return self.name
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+
+def _copy_values(what: str, targets: Mapping[int, torch.Tensor], values: Mapping) -> None:
+    """Copy ``values`` {step: tensor} into ``targets`` {step: tensor} in place, checking steps and shapes."""
+    values = {int(k): v for k, v in values.items()}
+    if set(values) != set(targets):
+        raise ValueError(f"{what}: the saved control steps {sorted(values)} differ from this problem's "
+                         f"{sorted(targets)}")
+    for k, v in values.items():
+        if not isinstance(v, torch.Tensor) or v.shape != targets[k].shape:
+            shape = list(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+            raise ValueError(f"{what}: the saved control at step {k} has shape {shape}, this problem's has "
+                             f"{list(targets[k].shape)}")
+    with torch.no_grad():
+        for k, v in values.items():
+            targets[k].copy_(v)
+
+
+class FControl(Control):
+    """Deformation-gradient controls keyed by the step at which they act: ``{step: U [N, 2, 2]}`` in one mode."""
+
+    kind = "F"
 
     def __init__(self, controls: Mapping[int, torch.Tensor], mode: str = "add"):
         if mode not in CONTROL_MODES:
             raise ValueError(f"ControlSchedule: mode must be one of {CONTROL_MODES}, got {mode!r}")
         self.mode = mode
-        self.controls = dict(controls)
+        self.controls = {int(k): U for k, U in controls.items()}
         for step, U in self.controls.items():
             if int(step) < 0:
                 raise ValueError(f"ControlSchedule: control steps must be >= 0, got {step}")
             if not isinstance(U, torch.Tensor) or U.dim() != 3 or tuple(U.shape[1:]) != (2, 2):
                 raise ValueError(f"ControlSchedule: control at step {step} must be a [N, 2, 2] tensor")
 
-    @staticmethod
-    def every(stride: int, steps: int, n: int, mode: str = "add", dtype=torch.float64, device=None,
-              requires_grad: bool = True) -> "ControlSchedule":
+    @classmethod
+    def every(cls, stride: int, steps: int, n: int, mode: str = "add", dtype=torch.float64, device=None,
+              requires_grad: bool = True) -> "FControl":
         """Neutral controls at steps 0, stride, 2 stride, ... < steps (the report's reduced control timesteps)."""
         if stride < 1:
             raise ValueError(f"ControlSchedule.every: stride must be >= 1, got {stride}")
@@ -61,7 +159,7 @@ class ControlSchedule:
         for t in range(0, steps, stride):
             U = neutral_control(n, mode, dtype, device)
             ctrl[t] = U.requires_grad_(requires_grad)
-        return ControlSchedule(ctrl, mode)
+        return cls(ctrl, mode)
 
     @property
     def steps(self) -> list[int]:
@@ -70,8 +168,140 @@ class ControlSchedule:
     def get(self, step: int) -> Optional[torch.Tensor]:
         return self.controls.get(step)
 
-    def parameters(self) -> Iterable[torch.Tensor]:
-        return [self.controls[t] for t in self.steps]
+    def parameters_at(self, step: int) -> list[torch.Tensor]:
+        U = self.controls.get(step)
+        return [] if U is None else [U]
 
-    def __len__(self) -> int:
-        return len(self.controls)
+    def act(self, step: int, state, body):
+        U = self.controls.get(step)
+        if U is None:
+            return state, body
+        return state.replace(F=apply_control(state.F, U, self.mode).contiguous()), body
+
+    def neutral(self, step: int) -> list[torch.Tensor]:
+        U = self.controls[step]
+        return [neutral_control(U.shape[0], self.mode, U.dtype, U.device)]
+
+    def state_dict(self) -> dict:
+        return {"kind": self.kind, "mode": self.mode,
+                "controls": {int(k): U.detach().cpu() for k, U in self.controls.items()}}
+
+    def load_state_dict(self, sd: Mapping) -> None:
+        if sd.get("kind", self.kind) != self.kind:
+            raise ValueError(f"FControl.load_state_dict: a {sd.get('kind')!r} control cannot load into an F control")
+        if sd.get("mode", self.mode) != self.mode:
+            raise ValueError(f"FControl.load_state_dict: saved mode {sd.get('mode')!r}, this control's is "
+                             f"{self.mode!r}")
+        _copy_values("FControl.load_state_dict", self.controls, sd["controls"])
+
+    @classmethod
+    def from_state_dict(cls, sd: Mapping) -> "FControl":
+        return cls({int(k): U for k, U in sd["controls"].items()}, sd.get("mode", "add"))
+
+    def describe(self) -> str:
+        return self.mode
+
+
+ControlSchedule = FControl
+
+
+class Controls(Control):
+    """Several controls used together, acting in their order at every step; itself a Control (a StepControl for
+    the simulator). Names (``control.name``) must be distinct: they key the state_dict."""
+
+    kind = "controls"
+
+    def __init__(self, controls: Sequence[Control] = ()):
+        self.items = list(controls)
+        for c in self.items:
+            if not callable(getattr(c, "act", None)) or not callable(getattr(c, "parameters_at", None)):
+                raise TypeError(f"Controls: {type(c).__name__} does not implement the Control protocol")
+        names = [c.name for c in self.items]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Controls: control names must be distinct, got {names}")
+        self._steps = sorted({t for c in self.items for t in c.steps})
+
+    @staticmethod
+    def of(controls) -> "Controls":
+        """``controls`` as a Controls: a Controls as is, one control or a list of them wrapped."""
+        if isinstance(controls, Controls):
+            return controls
+        if controls is None:
+            return Controls([])
+        if isinstance(controls, (list, tuple)):
+            return Controls(controls)
+        return Controls([controls])
+
+    @property
+    def name(self) -> str:
+        return "+".join(c.name for c in self.items)
+
+    @property
+    def steps(self) -> list[int]:
+        return list(self._steps)
+
+    def __iter__(self):
+        return iter(self.items)
+
+    def __getitem__(self, name: str) -> Control:
+        for c in self.items:
+            if c.name == name:
+                return c
+        raise KeyError(f"Controls: no control named {name!r} (have {[c.name for c in self.items]})")
+
+    def parameters_at(self, step: int) -> list[torch.Tensor]:
+        return [p for c in self.items for p in c.parameters_at(step)]
+
+    def parameters(self) -> list[torch.Tensor]:
+        return [p for t in self._steps for p in self.parameters_at(t)]
+
+    def act(self, step: int, state, body):
+        for c in self.items:
+            state, body = c.act(step, state, body)
+        return state, body
+
+    def neutral(self, step: int) -> list[torch.Tensor]:
+        return [v for c in self.items if step in c.steps for v in c.neutral(step)]
+
+    def state_dict(self) -> dict:
+        return {"kind": self.kind, "controls": {c.name: c.state_dict() for c in self.items}}
+
+    def load_state_dict(self, sd: Mapping) -> None:
+        if sd.get("kind") != self.kind:
+            if len(self.items) != 1:
+                raise ValueError(f"Controls.load_state_dict: a single {sd.get('kind')!r} control's state cannot "
+                                 f"load into {len(self.items)} controls")
+            self.items[0].load_state_dict(sd)
+            return
+        saved = sd["controls"]
+        if set(saved) != {c.name for c in self.items}:
+            raise ValueError(f"Controls.load_state_dict: saved controls {sorted(saved)}, this problem has "
+                             f"{sorted(c.name for c in self.items)}")
+        for c in self.items:
+            c.load_state_dict(saved[c.name])
+
+    @classmethod
+    def from_state_dict(cls, sd: Mapping) -> "Controls":
+        if sd.get("kind") != cls.kind:
+            return Controls([Control.from_state_dict(sd)])
+        return Controls([Control.from_state_dict(v) for v in sd["controls"].values()])
+
+    def describe(self) -> str:
+        return ", ".join(c.describe() for c in self.items)
+
+
+def latest_step(steps: Sequence[int], step: int) -> Optional[int]:
+    """The last of the sorted ``steps`` that is <= ``step``, or None (controls that hold from their step on)."""
+    i = bisect.bisect_right(steps, step)
+    return steps[i - 1] if i else None
+
+
+def _all_tensors(obj) -> Iterable[torch.Tensor]:
+    if isinstance(obj, torch.Tensor):
+        yield obj
+    elif isinstance(obj, Mapping):
+        for v in obj.values():
+            yield from _all_tensors(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from _all_tensors(v)

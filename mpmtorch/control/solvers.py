@@ -1,15 +1,18 @@
 """Solvers of the spacetime control problem: the report's Algorithm 1 and joint optimization with torch optimizers.
 
-A ``ControlProblem`` is a simulator, a body, a horizon of T steps, a ControlSchedule (per-particle F controls every
-``control_stride`` steps) and a loss of the final state. Solvers change the controls in place and report one
-``IterationRecord`` per iteration to a callback (TensorBoard, checkpoints and progress bars hook in there).
+A ``ControlProblem`` is a simulator, a body, a horizon of T steps, controls (any mpmtorch.control.Control, e.g.
+per-particle F controls every ``control_stride`` steps, or several kinds together in a ``Controls``) and a loss of the
+final state. Solvers see the controls only through the protocol (``steps``, ``parameters_at(step)``,
+``parameters()``), change them in place and report one ``IterationRecord`` per iteration to a callback
+(TensorBoard, checkpoints and progress bars hook in there).
 
 Algorithm 1 (temporal iterations): for each control step k in temporal order, simulate from the cached state at k,
-take the gradient of the loss w.r.t. U_k alone and do gradient descent with a backtracking line search (halve the step
-until the Armijo condition L(U - a d) <= L(U) - c a <g, d> holds, at most ``max_trials`` halvings); with
-``normalized=True`` the direction is d = g / |g| as in the authors' code. The states at all later control steps are
-taken from the accepted trial rollout, so optimizing step k only simulates from k on. A temporal iteration that
-lowers the loss by less than ``tol`` (relative) means convergence.
+take the gradient of the loss w.r.t. the tensors of step k alone (every kind's) and do gradient descent with a
+backtracking line search (halve the step until the Armijo condition L(U - a d) <= L(U) - c a <g, d> holds, at most
+``max_trials`` halvings); with ``normalized=True`` the direction is d = g / |g| (|g| over all of step k's tensors) as
+in the authors' code. The states at all later control steps are taken from the accepted trial rollout, so optimizing
+step k only simulates from k on. A temporal iteration that lowers the loss by less than ``tol`` (relative) means
+convergence.
 
 Joint: all controls at once with Adam or L-BFGS, one full rollout per evaluation.
 
@@ -26,7 +29,7 @@ from typing import Callable, Optional
 
 import torch
 
-from .controls import ControlSchedule
+from .controls import Controls
 from .losses import CompositeLoss
 from ..physics.particles import Particles, State
 from ..physics.simulator import Simulator
@@ -65,10 +68,12 @@ class SolveResult:
 class ControlProblem:
     """The spacetime control problem: minimize loss(final state) over the controls of ``controls``."""
 
-    def __init__(self, sim: Simulator, particles: Particles, steps: int, controls: ControlSchedule,
-                 loss: CompositeLoss, checkpoint_every: int = 0):
+    def __init__(self, sim: Simulator, particles: Particles, steps: int, controls, loss: CompositeLoss,
+                 checkpoint_every: int = 0):
         if steps < 1:
             raise ValueError(f"ControlProblem: steps must be >= 1, got {steps}")
+        # One control or a list of them, held as a Controls (itself a Control).
+        controls = Controls.of(controls)
         bad = [t for t in controls.steps if t >= steps]
         if bad:
             raise ValueError(f"ControlProblem: control steps {bad} are not before the horizon of {steps} steps")
@@ -87,6 +92,13 @@ class ControlProblem:
     def final_state(self) -> State:
         with torch.no_grad():
             return self.evaluate()[2].final
+
+
+def _norm(ts) -> float:
+    """The 2-norm of several tensors taken as one vector (of one tensor: exactly its norm)."""
+    if len(ts) == 1:
+        return float(ts[0].norm())
+    return math.sqrt(sum(float(t.norm()) ** 2 for t in ts))
 
 
 def _finite(*ts) -> bool:
@@ -142,39 +154,43 @@ class Algorithm1:
             loss_start = loss
             trials_total, rejected, grad_sq, last_alpha, accepted_any = 0, 0, 0.0, 0.0, False
             for j, k in enumerate(steps):
-                U = problem.controls.controls[k]
+                params = problem.controls.parameters_at(k)
+                if not params:
+                    continue
                 later = steps[j + 1:]
                 state_k = cache[k].detach()
-                U.requires_grad_(True)
-                U.grad = None
+                for U in params:
+                    U.requires_grad_(True)
+                    U.grad = None
                 try:
                     total_k, _, _ = problem.evaluate(state_k, k)
-                    (g,) = torch.autograd.grad(total_k, [U])
+                    gs = torch.autograd.grad(total_k, params)
                 except SimulationError:
                     rejected += 1
                     if self.on_nonfinite == "stop":
                         stopped = True
                         break
                     continue
-                if not _finite(total_k, g):
+                if not _finite(total_k, *gs):
                     rejected += 1
                     if self.on_nonfinite == "stop":
                         stopped = True
                         break
                     continue
                 base = float(total_k.detach())
-                gn = float(g.norm())
+                gn = _norm(gs)
                 grad_sq += gn * gn
                 if gn == 0.0:
                     continue
-                d = g / gn if self.normalized else g
-                slope = float((g * d).sum())
+                ds = [g / gn for g in gs] if self.normalized else list(gs)
+                slope = sum(float((g * d).sum()) for g, d in zip(gs, ds))
                 alpha = self.step_size
                 for trial in range(self.max_trials):
                     trials_total += 1
-                    old = U.detach().clone()
+                    old = [U.detach().clone() for U in params]
                     with torch.no_grad():
-                        U.sub_(alpha * d)
+                        for U, d in zip(params, ds):
+                            U.sub_(alpha * d)
                     new_total, new_terms, new_r = self._trial_loss(problem, state_k, k, later)
                     if new_total is not None and float(new_total) <= base - self.armijo * alpha * slope:
                         loss, cur_terms = float(new_total), _as_floats(new_terms)
@@ -185,9 +201,11 @@ class Algorithm1:
                     if new_total is None:
                         rejected += 1
                     with torch.no_grad():
-                        U.copy_(old)
+                        for U, o in zip(params, old):
+                            U.copy_(o)
                     alpha *= self.shrink
-                U.requires_grad_(False)
+                for U in params:
+                    U.requires_grad_(False)
             self.iteration += 1
             rel = (loss_start - loss) / max(abs(loss_start), 1e-300)
             # No accepted step at any control step means the deterministic next iteration would repeat this one.
@@ -197,8 +215,8 @@ class Algorithm1:
             self.history.append(rec)
             if callback is not None:
                 callback(rec)
-        for k in steps:
-            problem.controls.controls[k].requires_grad_(False)
+        for U in problem.controls.parameters():
+            U.requires_grad_(False)
         return SolveResult(self.iteration, loss, cur_terms, self.converged, stopped, self.history)
 
 

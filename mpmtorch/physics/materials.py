@@ -1,4 +1,5 @@
-"""Materials: which stress a particle feels and what plastic state it carries.
+"""Materials: which stress a particle feels and what plastic state it carries (see :class:`Material` for the hooks a
+material declares; a new material is one subclass in one file, e.g. materials_stvk.py).
 
 Built-in materials run in the compiled ``kirchhoff_stress`` op (hand-written backward); ``TorchStress`` wraps any
 differentiable callable or ``nn.Module`` (gradients reach its parameters). Per-particle Young's modulus E and Poisson
@@ -28,14 +29,49 @@ def lame_parameters(E: torch.Tensor, nu: torch.Tensor) -> tuple[torch.Tensor, to
 
 
 class Material(nn.Module):
-    """Base class. ``kernel_id`` is the compiled stress model, or None for a torch-defined stress."""
+    """A material: its stress and, optionally, what it does around the substep. The simulator groups particles by
+    material and calls, for each group that has particles, only the hooks its material declares (overrides):
+
+    ``kernel_id``         the compiled stress model (see the module docstring), or None: ``stress`` in torch.
+    ``stress(F, mu, lam)``  the Kirchhoff stress tau [n, 2, 2] of F [n, 2, 2], mu, lam [n] (torch materials).
+    ``plastic_state``     names of the per-particle plastic state it carries (in ``State.plastic``, [N] over all
+                          particles, initialized by ``initial_plastic``); () for elastic materials: nothing stored.
+    ``harden(mu, lam, plastic)``  the Lame parameters [n] its stress uses, scaled by its plastic state (before the
+                          stress; ``plastic``: name -> [n] of the group).
+    ``project(F, plastic)``  the plastic projection after the substep: (F [n, 2, 2], plastic dict), e.g. snow's
+                          singular-value clamp with the change of volume moved into Jp.
+    ``reset(F)``          F [n, 2, 2] after the step and the projection, e.g. the fluid's sqrt(J) I.
+
+    A hook that a material does not override costs a scene nothing (no op, no stored tensor).
+    """
 
     kernel_id: Optional[int] = None
-    plastic: bool = False
-    isotropic_reset: bool = False  # F <- sqrt(J) I after each step (fluids: only J matters, F need not shear)
+    plastic_state: tuple[str, ...] = ()
 
     def stress(self, F: torch.Tensor, mu: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__}: a material without kernel_id must define stress()")
+
+    def initial_plastic(self, name: str, n: int, dtype: torch.dtype, device) -> torch.Tensor:
+        """Initial value [n] of the plastic state ``name`` (default 1: a ratio with no plastic deformation yet)."""
+        return torch.ones(n, dtype=dtype, device=device)
+
+    def harden(self, mu: torch.Tensor, lam: torch.Tensor,
+               plastic: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        return mu, lam
+
+    def project(self, F: torch.Tensor, plastic: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        return F, plastic
+
+    def reset(self, F: torch.Tensor) -> torch.Tensor:
+        return F
+
+    def declares(self, hook: str) -> bool:
+        """Whether this material overrides ``hook`` ('stress', 'harden', 'project' or 'reset')."""
+        return getattr(type(self), hook) is not getattr(Material, hook)
+
+    @property
+    def plastic(self) -> bool:
+        return bool(self.plastic_state)
 
 
 class FixedCorotated(Material):
@@ -60,7 +96,11 @@ class Fluid(Material):
     is reset to sqrt(J) I, which keeps J and drops the irrelevant shear (as in mpm88)."""
 
     kernel_id = KERNEL_FLUID
-    isotropic_reset = True
+
+    def reset(self, F: torch.Tensor) -> torch.Tensor:
+        J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+        eye = torch.eye(2, dtype=F.dtype, device=F.device)
+        return torch.sqrt(J.clamp_min(0))[:, None, None] * eye
 
 
 class Snow(Material):
@@ -69,7 +109,7 @@ class Snow(Material):
     [1 - theta_c, 1 + theta_s] and the change of volume goes into Jp."""
 
     kernel_id = KERNEL_FIXED_COROTATED
-    plastic = True
+    plastic_state = ("Jp",)
 
     def __init__(self, theta_c: float = 2.5e-2, theta_s: float = 7.5e-3, hardening: float = 10.0,
                  jp_min: float = 0.6, jp_max: float = 20.0):
@@ -79,6 +119,14 @@ class Snow(Material):
         self.theta_c, self.theta_s, self.hardening = float(theta_c), float(theta_s), float(hardening)
         # Jp is clamped so the exponential hardening stays finite over long horizons.
         self.jp_min, self.jp_max = float(jp_min), float(jp_max)
+
+    def harden(self, mu, lam, plastic):
+        h = torch.exp(self.hardening * (1.0 - plastic["Jp"]))
+        return mu * h, lam * h
+
+    def project(self, F, plastic):
+        Fc, ratio = clamp_singular_values_2d(F, 1.0 - self.theta_c, 1.0 + self.theta_s)
+        return Fc, {"Jp": (plastic["Jp"] * ratio).clamp(self.jp_min, self.jp_max)}
 
 
 class TorchStress(Material):

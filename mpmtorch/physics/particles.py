@@ -2,7 +2,8 @@
 
 ``Particles`` is what a user builds a body from: positions and the per-particle constants (mass, volume, material
 index and Young's modulus / Poisson ratio), plus optional initial velocity, F and C. ``State`` is what a substep
-advances: x, v, C, F and, only for plastic materials, the plastic volume ratio Jp.
+advances: x, v, C, F and, only where a used material declares one, its named plastic state (snow: the plastic volume
+ratio Jp).
 
 Shapes: N particles, D = 2. x, v [N, D] (world units, units/s); C, F [N, D, D]; mass [N]; vol [N] (area);
 material [N] int64 index into the scene's material list; E [N] Young's modulus (Pa); nu [N] Poisson ratio.
@@ -10,37 +11,70 @@ material [N] int64 index into the scene's material list; E [N] Young's modulus (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
-from typing import Optional
+from dataclasses import dataclass, replace
+from typing import Mapping, Optional
 
 import torch
 
 
-@dataclass
 class State:
-    """The particle state one substep advances."""
+    """The particle state one substep advances: x, v, C, F and the named plastic state of the materials that carry
+    one (``plastic``: name -> [N] tensor over all particles; empty unless a used material declares state, e.g.
+    snow's ``Jp``). ``State(x, v, C, F, Jp)`` and ``state.Jp`` stay the short form for snow's plastic ratio."""
 
-    x: torch.Tensor  # [N, D]
-    v: torch.Tensor  # [N, D]
-    C: torch.Tensor  # [N, D, D]
-    F: torch.Tensor  # [N, D, D]
-    Jp: Optional[torch.Tensor] = None  # [N] plastic volume ratio; None unless a material is plastic
+    __slots__ = ("x", "v", "C", "F", "plastic")
+
+    def __init__(self, x: torch.Tensor, v: torch.Tensor, C: torch.Tensor, F: torch.Tensor,
+                 Jp: Optional[torch.Tensor] = None, plastic: Optional[Mapping[str, torch.Tensor]] = None):
+        self.x = x  # [N, D]
+        self.v = v  # [N, D]
+        self.C = C  # [N, D, D]
+        self.F = F  # [N, D, D]
+        self.plastic = dict(plastic) if plastic else {}  # name -> [N]
+        if Jp is not None:
+            self.plastic["Jp"] = Jp
+
+    @property
+    def Jp(self) -> Optional[torch.Tensor]:
+        """[N] plastic volume ratio (snow); None unless a material carries it."""
+        return self.plastic.get("Jp")
+
+    @Jp.setter
+    def Jp(self, value: Optional[torch.Tensor]) -> None:
+        if value is None:
+            self.plastic.pop("Jp", None)
+        else:
+            self.plastic["Jp"] = value
 
     @property
     def n(self) -> int:
         return self.x.shape[0]
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        return {"x": self.x, "v": self.v, "C": self.C, "F": self.F, **self.plastic}
+
+    def replace(self, **changes) -> "State":
+        """A copy with some of x, v, C, F or plastic replaced (tensors are shared, not copied)."""
+        kw = {"x": self.x, "v": self.v, "C": self.C, "F": self.F, "plastic": self.plastic}
+        kw.update(changes)
+        return State(**kw)
+
+    def _map(self, fn) -> "State":
+        return State(fn(self.x), fn(self.v), fn(self.C), fn(self.F),
+                     plastic={k: fn(t) for k, t in self.plastic.items()})
 
     def detach(self) -> "State":
-        return State(**{k: t.detach() for k, t in self.tensors().items()})
+        return self._map(lambda t: t.detach())
 
     def clone(self) -> "State":
-        return State(**{k: t.clone() for k, t in self.tensors().items()})
+        return self._map(lambda t: t.clone())
 
     def to(self, *args, **kwargs) -> "State":
-        return State(**{k: t.to(*args, **kwargs) for k, t in self.tensors().items()})
+        return self._map(lambda t: t.to(*args, **kwargs))
+
+    def __repr__(self) -> str:
+        names = ", ".join(f"{k}={list(t.shape)}" for k, t in self.tensors().items())
+        return f"State({names})"
 
 
 @dataclass
@@ -75,6 +109,7 @@ class Particles:
                          nu=full(nu), material=torch.full((n,), int(material), dtype=torch.int64, device=x.device))
 
     def initial_state(self, plastic: bool = False) -> State:
+        """x, v, C, F as given (defaults: zero v and C, identity F); ``plastic=True`` adds Jp = 1 (snow)."""
         n, D = self.x.shape
         eye = torch.eye(D, dtype=self.dtype, device=self.x.device)
         return State(

@@ -2,10 +2,12 @@
 
 A step reads like mpm88: stress of the current F -> fused substep op (P2G with stress folded into the affine
 momentum, grid update with gravity, drag and walls, G2P, x' = x + dt v', F' = (I + dt C') F) -> plastic projection
-(only for plastic materials). Deformation-gradient controls act on F at the start of their step.
+-> the hooks the materials declare (plastic projection, F reset; see mpmtorch.physics.materials.Material). Controls
+act at the start of their step through ``act(step, state, body) -> (state, body)`` (the :class:`StepControl`
+protocol; mpmtorch.control defines F and material-parameter controls): the physics layer knows no control kind.
 
 Memory (DESIGN.md): under ``torch.no_grad()`` nothing is kept per step. With gradients, each step keeps only its
-particle inputs (x, v, C, F, stress; Jp for plastic materials); the grid is recomputed inside the backward.
+particle inputs (x, v, C, F, stress; the plastic state, e.g. Jp, where a used material carries one); the grid is recomputed inside the backward.
 ``checkpoint_every=K`` keeps one state per K steps and recomputes the segment in the backward (O(T/K + K) memory for
 one extra forward).
 
@@ -20,8 +22,8 @@ Example::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Callable, Optional, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import nn
@@ -29,9 +31,8 @@ from torch.utils.checkpoint import checkpoint
 
 from ..ops import reference
 from ..ops.extension import require
-from ..control.controls import ControlSchedule, apply_control
 from .grid import Grid, Walls
-from .materials import FixedCorotated, Material, Snow, clamp_singular_values_2d, lame_parameters
+from .materials import FixedCorotated, Material, lame_parameters
 from ..ops.functions import BACKENDS, StressFunction, SubstepFunction
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
@@ -46,24 +47,92 @@ DEFAULT_MASS_THRESHOLD_RATIO = 1e-9
 
 @dataclass
 class Body:
-    """Per-particle constants of one rollout, derived from Particles (mu and lam stay differentiable in E, nu)."""
+    """Per-particle constants of one rollout, derived from Particles (mu and lam stay differentiable in E, nu), and
+    the particle groups whose materials declare a hook (only groups that have particles)."""
 
     mass: torch.Tensor  # [N]
     vol: torch.Tensor  # [N]
     mu: torch.Tensor  # [N]
     lam: torch.Tensor  # [N]
     kernel_material: torch.Tensor  # [N] int32 compiled stress id (torch-stress particles: 0 with mu = lam = 0)
-    torch_groups: list = field(default_factory=list)  # [(Material, index [n_k] int64)]
-    snow_groups: list = field(default_factory=list)  # [(Snow, index [n_k] int64)]
-    reset_index: Optional[torch.Tensor] = None  # particles whose F is reset to sqrt(J) I
+    torch_groups: list = field(default_factory=list)  # [(Material, index [n_k] int64)] stress in torch
+    harden_groups: list = field(default_factory=list)  # [(Material, index)] materials that declare harden
+    project_groups: list = field(default_factory=list)  # ... project
+    reset_groups: list = field(default_factory=list)  # ... reset
+    plastic_state: dict = field(default_factory=dict)  # name -> the Material whose initial_plastic creates it
     mass_threshold: float = 0.0
     substep_args: Optional[tuple] = None  # the substep op's non-tensor arguments, built once per rollout
     mu_full: Optional[torch.Tensor] = None  # [N] mu and lam before zeroing for torch-stress particles: what
     lam_full: Optional[torch.Tensor] = None  # [N] those materials' own stress functions receive
+    applied: dict = field(default_factory=dict)  # control key -> control step whose values this body carries
 
     @property
     def plastic(self) -> bool:
-        return bool(self.snow_groups)
+        return bool(self.plastic_state)
+
+    @property
+    def torch_side(self) -> bool:
+        """Whether torch work follows the compiled stress or substep (its outputs are checked in torch)."""
+        return bool(self.torch_groups or self.project_groups or self.reset_groups)
+
+    def with_lame(self, mu: torch.Tensor, lam: torch.Tensor, applied: Optional[dict] = None) -> "Body":
+        """This body with other Lame parameters mu, lam [N] (e.g. from a material-parameter control), ``applied``
+        merged into :attr:`applied`. Torch-stress particles keep zero compiled stress."""
+        mu_k, lam_k = _kernel_lame(mu, lam, self.torch_groups)
+        return replace(self, mu=mu_k.contiguous(), lam=lam_k.contiguous(), mu_full=mu, lam_full=lam,
+                       applied={**self.applied, **(applied or {})})
+
+    def with_elasticity(self, E: torch.Tensor, nu: torch.Tensor, applied: Optional[dict] = None) -> "Body":
+        """This body with Young's modulus E [N] and Poisson ratio nu [N] (in (-1, 0.5)); see :meth:`with_lame`."""
+        mu, lam = lame_parameters(E, nu)
+        return self.with_lame(mu, lam, applied)
+
+
+def _kernel_lame(mu: torch.Tensor, lam: torch.Tensor, torch_groups: list) -> tuple[torch.Tensor, torch.Tensor]:
+    if not torch_groups:
+        return mu, lam
+    # Torch-stress particles get zero compiled stress; their stress is written in after the kernel call.
+    zero = torch.zeros(mu.shape[0], dtype=torch.bool, device=mu.device)
+    for _, idx in torch_groups:
+        zero[idx] = True
+    return torch.where(zero, torch.zeros_like(mu), mu), torch.where(zero, torch.zeros_like(lam), lam)
+
+
+def _group_plastic(plastic: dict, material: Material, idx: torch.Tensor) -> dict:
+    return {name: plastic[name][idx] for name in material.plastic_state}
+
+
+@runtime_checkable
+class StepControl(Protocol):
+    """What a rollout needs of a control: act on the state (and the body's constants) at the start of a step.
+
+    Called at the start of every step t of a rollout; returns its inputs unchanged where it does not act. A body
+    it changes is carried to the following steps of the rollout. mpmtorch.control.Control implements it."""
+
+    def act(self, step: int, state: State, body: Body) -> tuple[State, Body]: ...
+
+
+class _ControlChain:
+    def __init__(self, controls: Sequence[StepControl]):
+        self.controls = list(controls)
+
+    def act(self, step: int, state: State, body: Body) -> tuple[State, Body]:
+        for c in self.controls:
+            state, body = c.act(step, state, body)
+        return state, body
+
+
+def _as_step_control(controls) -> Optional[StepControl]:
+    if controls is None:
+        return None
+    if isinstance(controls, (list, tuple)):
+        for c in controls:
+            _as_step_control(c)
+        return _ControlChain(controls) if controls else None
+    if not callable(getattr(controls, "act", None)):
+        raise TypeError(f"Simulator.rollout: controls must have act(step, state, body) -> (state, body) (e.g. "
+                        f"mpmtorch.FControl) or be a list of such, got {type(controls).__name__}")
+    return controls
 
 
 @dataclass
@@ -166,42 +235,42 @@ class Simulator(nn.Module):
             raise ValueError("Simulator: particle masses and volumes must be positive")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
-        torch_groups, snow_groups, reset = [], [], []
+        groups = []
         for k, m in enumerate(self.materials):
             idx = torch.nonzero(mat == k).flatten()
             if idx.numel() == 0:
                 continue
-            if m.kernel_id is None:
-                torch_groups.append((m, idx))
-            else:
+            groups.append((m, idx))
+            if m.kernel_id is not None:
                 kernel[idx] = m.kernel_id
-            if isinstance(m, Snow):
-                snow_groups.append((m, idx))
-            if m.isotropic_reset:
-                reset.append(idx)
-        if torch_groups:
-            # Torch-stress particles get zero compiled stress; their stress is written in after the kernel call.
-            zero = torch.zeros(n, dtype=torch.bool, device=p.x.device)
-            for _, idx in torch_groups:
-                zero[idx] = True
-            mu_k = torch.where(zero, torch.zeros_like(mu), mu)
-            lam_k = torch.where(zero, torch.zeros_like(lam), lam)
-        else:
-            mu_k, lam_k = mu, lam
+        torch_groups = [(m, idx) for m, idx in groups if m.kernel_id is None]
+        plastic_state = {}
+        for m, _ in groups:
+            for name in m.plastic_state:
+                plastic_state.setdefault(name, m)
+        mu_k, lam_k = _kernel_lame(mu, lam, torch_groups)
         threshold = self.mass_threshold
         if threshold is None:
             threshold = DEFAULT_MASS_THRESHOLD_RATIO * (float(p.mass.detach().mean()) if n else 1.0)
         body = Body(mass=p.mass.contiguous(), vol=p.vol.contiguous(), mu=mu_k.contiguous(), lam=lam_k.contiguous(),
-                    kernel_material=kernel, torch_groups=torch_groups, snow_groups=snow_groups,
-                    reset_index=torch.cat(reset) if reset else None, mass_threshold=float(threshold),
-                    mu_full=mu, lam_full=lam)
+                    kernel_material=kernel, torch_groups=torch_groups,
+                    harden_groups=[g for g in groups if g[0].declares("harden")],
+                    project_groups=[g for g in groups if g[0].declares("project")],
+                    reset_groups=[g for g in groups if g[0].declares("reset")],
+                    plastic_state=plastic_state, mass_threshold=float(threshold), mu_full=mu, lam_full=lam)
         return body
 
     def initial_state(self, particles: Particles) -> State:
-        plastic = any(isinstance(m, Snow) for m in self.materials) and any(
-            bool((particles.material == k).any()) for k, m in enumerate(self.materials) if isinstance(m, Snow))
-        s = particles.initial_state(plastic=plastic)
-        return State(*(t.contiguous() if t is not None else None for t in (s.x, s.v, s.C, s.F, s.Jp)))
+        """The particles' initial state, with the plastic state of every material that particles use and that
+        carries one (nothing extra for elastic scenes)."""
+        s = particles.initial_state()
+        plastic = {}
+        for k, m in enumerate(self.materials):
+            for name in m.plastic_state:
+                if name not in plastic and bool((particles.material == k).any()):
+                    plastic[name] = m.initial_plastic(name, particles.n, particles.dtype,
+                                                      particles.x.device).contiguous()
+        return State(s.x.contiguous(), s.v.contiguous(), s.C.contiguous(), s.F.contiguous(), plastic=plastic)
 
     def stable_dt(self, particles: Particles, state: Optional[State] = None, cfl: float = 0.5) -> float:
         """The CFL time step of these particles on this grid (see mpmtorch.cfl_dt)."""
@@ -211,27 +280,31 @@ class Simulator(nn.Module):
 
     # ------------------------------------------------------------------------------------------------ one step
 
-    def stress(self, F: torch.Tensor, Jp: Optional[torch.Tensor], body: Body) -> torch.Tensor:
-        """Kirchhoff stress [N, 2, 2] of every particle."""
+    def stress(self, F: torch.Tensor, plastic, body: Body) -> torch.Tensor:
+        """Kirchhoff stress [N, 2, 2] of every particle. plastic: State.plastic (name -> [N]; a tensor means Jp)."""
+        if isinstance(plastic, torch.Tensor):
+            plastic = {"Jp": plastic}
         mu, lam = body.mu, body.lam
-        if body.snow_groups:
-            for m, idx in body.snow_groups:
-                harden = torch.exp(m.hardening * (1.0 - Jp[idx]))
-                mu = mu.index_copy(0, idx, mu[idx] * harden)
-                lam = lam.index_copy(0, idx, lam[idx] * harden)
+        for m, idx in body.harden_groups:
+            if m.kernel_id is not None:  # torch-stress materials harden their own slice below
+                mu_g, lam_g = m.harden(mu[idx], lam[idx], _group_plastic(plastic, m, idx))
+                mu, lam = mu.index_copy(0, idx, mu_g), lam.index_copy(0, idx, lam_g)
         if self.backend == "compiled":
             tau = StressFunction.apply(F, mu, lam, body.kernel_material, ())
         else:
             tau = reference.kirchhoff_stress(F, mu, lam, body.kernel_material)
         for m, idx in body.torch_groups:
-            tau = tau.index_copy(0, idx, m.stress(F[idx], body.mu_full[idx], body.lam_full[idx]))
+            mu_g, lam_g = body.mu_full[idx], body.lam_full[idx]
+            if m.declares("harden"):
+                mu_g, lam_g = m.harden(mu_g, lam_g, _group_plastic(plastic, m, idx))
+            tau = tau.index_copy(0, idx, m.stress(F[idx], mu_g, lam_g))
         return tau
 
-    def step(self, state: State, body: Body, control: Optional[torch.Tensor] = None,
-             mode: str = "add") -> State:
-        """Advance one step. ``control`` [N, 2, 2] acts on F first (see mpmtorch.controls)."""
-        F = state.F if control is None else apply_control(state.F, control, mode).contiguous()
-        tau = self.stress(F, state.Jp, body)
+    def step(self, state: State, body: Body) -> State:
+        """Advance one step: stress, fused substep, then the materials' projection and F reset hooks. Controls act
+        on the state before it (see :meth:`rollout`)."""
+        F = state.F
+        tau = self.stress(F, state.plastic, body)
         args = body.substep_args
         if args is None:
             args = body.substep_args = (list(self.grid.origin), self.grid.dx, list(self.grid.res), self.order,
@@ -241,28 +314,28 @@ class Simulator(nn.Module):
             x, v, C, F_new = SubstepFunction.apply(state.x, state.v, state.C, F, tau, body.mass, body.vol, args)
         else:
             x, v, C, F_new = reference.substep(state.x, state.v, state.C, F, tau, body.mass, body.vol, *args)
-        Jp = state.Jp
-        for m, idx in body.snow_groups:
-            Fc, ratio = clamp_singular_values_2d(F_new[idx], 1.0 - m.theta_c, 1.0 + m.theta_s)
-            F_new = F_new.index_copy(0, idx, Fc)
-            Jp = Jp.index_copy(0, idx, (Jp[idx] * ratio).clamp(m.jp_min, m.jp_max))
-        if body.reset_index is not None:
-            idx = body.reset_index
-            Fi = F_new[idx]
-            J = Fi[:, 0, 0] * Fi[:, 1, 1] - Fi[:, 0, 1] * Fi[:, 1, 0]
-            eye = torch.eye(2, dtype=F_new.dtype, device=F_new.device)
-            F_new = F_new.index_copy(0, idx, torch.sqrt(J.clamp_min(0))[:, None, None] * eye)
-        return State(x, v, C, F_new, Jp)
+        plastic = state.plastic
+        if body.project_groups:
+            plastic = dict(plastic)
+            for m, idx in body.project_groups:
+                F_g, new = m.project(F_new[idx], _group_plastic(plastic, m, idx))
+                F_new = F_new.index_copy(0, idx, F_g)
+                for name, value in new.items():
+                    plastic[name] = plastic[name].index_copy(0, idx, value)
+        for m, idx in body.reset_groups:
+            F_new = F_new.index_copy(0, idx, m.reset(F_new[idx]))
+        return State(x, v, C, F_new, plastic=plastic)
 
     # ------------------------------------------------------------------------------------------------ rollouts
 
-    def rollout(self, particles: Particles, steps: int, controls: Optional[ControlSchedule] = None,
+    def rollout(self, particles: Particles, steps: int, controls=None,
                 state: Optional[State] = None, start_step: int = 0, checkpoint_every: int = 0,
                 keep: Sequence[int] = (), record_every: int = 0,
                 on_step: Optional[Callable[[int, State], None]] = None) -> Rollout:
         """Run ``steps`` steps from ``state`` (default: the particles' initial state) starting at ``start_step``.
 
-        controls: a ControlSchedule; its control for step t acts at the start of step t (absolute step numbers).
+        controls: a StepControl (e.g. mpmtorch.FControl, or mpmtorch.Controls holding several) or a list of them;
+            each acts at the start of every step t (absolute step numbers) through act(t, state, body).
         checkpoint_every: 0 keeps every step's inputs for the backward; K > 0 recomputes segments of K steps.
         keep: absolute steps whose start-of-step state is returned in ``Rollout.states`` (with autograd history).
         record_every: store detached positions every that many steps (and the last) in ``Rollout.frames``.
@@ -271,11 +344,17 @@ class Simulator(nn.Module):
         """
         if steps < 0:
             raise ValueError(f"Simulator.rollout: steps must be >= 0, got {steps}")
+        controls = _as_step_control(controls)
         body = self.prepare(particles)
         if state is None:
             state = self.initial_state(particles)
         if state.n != particles.n:
             raise ValueError(f"Simulator.rollout: state has {state.n} particles but particles has {particles.n}")
+        missing = [name for name in body.plastic_state if name not in state.plastic]
+        if missing:
+            raise ValueError(f"Simulator.rollout: the state lacks the plastic state {missing} that material "
+                             f"{type(body.plastic_state[missing[0]]).__name__} carries; start from "
+                             f"sim.initial_state(particles)")
         if self.dt_policy == "error" or (self.dt_policy == "warn" and not self._dt_reported):
             limit = self.stable_dt(particles, state, cfl=CFL_LIMIT)
             if self.dt > limit:
@@ -283,7 +362,6 @@ class Simulator(nn.Module):
             check_dt(self.dt, limit, self.dt_policy)
         keep = set(int(k) for k in keep)
         out = Rollout(final=state)
-        mode = controls.mode if controls is not None else "add"
         t, end = start_step, start_step + steps
         if record_every:
             out.frames.append(state.x.detach().clone())
@@ -297,9 +375,9 @@ class Simulator(nn.Module):
                 if t < k < seg_end:
                     seg_end = k
             if seg_end - t > 1:
-                state = self._checkpointed_segment(state, body, controls, mode, t, seg_end)
+                state, body = self._checkpointed_segment(state, body, controls, t, seg_end)
             else:
-                state = self._checked_step(state, body, controls, mode, t)
+                state, body = self._checked_step(state, body, controls, t)
             if on_step is not None or record_every:
                 for s in range(t + 1, seg_end + 1):
                     if record_every and (s % record_every == 0 or s == end):
@@ -313,10 +391,10 @@ class Simulator(nn.Module):
         out.final = state
         return out
 
-    def _checked_step(self, state: State, body: Body, controls, mode, t: int) -> State:
-        U = controls.get(t) if controls is not None else None
+    def _checked_step(self, state: State, body: Body, controls, t: int) -> tuple[State, Body]:
+        acted, body = (state, body) if controls is None else controls.act(t, state, body)
         try:
-            new = self.step(state, body, U, mode)
+            new = self.step(acted, body)
         except SimulationError:
             raise
         except ValueError as exc:
@@ -330,8 +408,7 @@ class Simulator(nn.Module):
             if "neo-Hookean" in msg:
                 raise SimulationError(f"step {t}: {msg}", t, "F", state.detach()) from exc
             raise
-        if self.check_finite and (self.backend == "reference" or body.torch_groups or body.snow_groups
-                                  or body.reset_index is not None):
+        if self.check_finite and (self.backend == "reference" or body.torch_side):
             # The compiled substep checks its own outputs; what runs after it in torch (torch stress, plastic
             # projection, the fluid's F reset) and the reference path are checked here. v first: x' = x + dt v'.
             for name in ("v", "C", "F", "x"):
@@ -352,20 +429,20 @@ class Simulator(nn.Module):
                                      f"(|J| < min_J = {self.min_J}); fixed-corotated has finite energy at J = 0 and "
                                      f"does not push back, so such a body stays collapsed. Use smaller controls, "
                                      f"a smaller dt, or neo-Hookean", t, "F", state.detach())
-        return new
+        return new, body
 
-    def _checkpointed_segment(self, state: State, body: Body, controls, mode, t0: int, t1: int) -> State:
-        has_jp = state.Jp is not None
+    def _checkpointed_segment(self, state: State, body: Body, controls, t0: int, t1: int) -> tuple[State, Body]:
+        names = list(state.plastic)
 
-        def run(x, v, C, F, *jp):
-            s = State(x, v, C, F, jp[0] if has_jp else None)
+        def run(x, v, C, F, *plastic):
+            s, b = State(x, v, C, F, plastic=dict(zip(names, plastic))), body
             for t in range(t0, t1):
-                s = self._checked_step(s, body, controls, mode, t)
-            return (s.x, s.v, s.C, s.F) + ((s.Jp,) if has_jp else ())
+                s, b = self._checked_step(s, b, controls, t)
+            return (s.x, s.v, s.C, s.F) + tuple(s.plastic[k] for k in names), b
 
-        tensors = (state.x, state.v, state.C, state.F) + ((state.Jp,) if has_jp else ())
-        outs = checkpoint(run, *tensors, use_reentrant=False)
-        return State(*outs[:4], outs[4] if has_jp else None)
+        tensors = (state.x, state.v, state.C, state.F) + tuple(state.plastic[k] for k in names)
+        outs, body = checkpoint(run, *tensors, use_reentrant=False)
+        return State(*outs[:4], plastic=dict(zip(names, outs[4:]))), body
 
     def _check_inside(self, state: State, step: int, last_good: State) -> None:
         lo_m, hi_m = margins(self.order)
