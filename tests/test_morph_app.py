@@ -17,7 +17,7 @@ import mpmtorch.app.morph as morph_app
 from mpmtorch.app import build
 from mpmtorch.app.config import ConfigError, register_configs, validate, validate_common
 from mpmtorch.app.morph import run_morph
-from mpmtorch.app.outputs import RunDirectoryError
+from mpmtorch.app.outputs import RunDirectoryError, load_controls
 from mpmtorch.app.simulate import run_simulate
 from mpmtorch.control.checkpoint import CheckpointError
 
@@ -170,11 +170,11 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
         run_morph(_compose(over), cut)
     monkeypatch.setattr(morph_app, "save_checkpoint", real_save)
     run_morph(_compose(over + ["resume=true"]), cut)
-    a = torch.load(os.path.join(full, "controls.pt"), weights_only=True)["controls"]
-    b = torch.load(os.path.join(cut, "controls.pt"), weights_only=True)["controls"]
-    assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    a, b = (load_controls(os.path.join(d, "controls.pt")) for d in (full, cut))
+    assert a.steps == b.steps
+    for k in a.steps:
+        for u, w in zip(a.parameters_at(k), b.parameters_at(k)):
+            assert torch.equal(u, w), k
     ma, mb = (json.load(open(os.path.join(d, "metrics.json"))) for d in (full, cut))
     assert ma["iterations"] == mb["iterations"] == 4
     assert ma["loss"] == mb["loss"]

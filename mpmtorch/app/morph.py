@@ -19,7 +19,7 @@ from dataclasses import replace
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..control.checkpoint import CheckpointError, config_fingerprint, load_checkpoint, save_checkpoint
+from ..control.checkpoint import config_fingerprint, load_checkpoint, load_controls_into, save_checkpoint
 from ..control.solvers import ControlProblem
 from ..shapes.pointcloud_io import load_particles
 from . import build
@@ -136,11 +136,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     done = False
     if cfg.resume and os.path.exists(ckpt_path):
         data = load_checkpoint(ckpt_path, fp)
-        for k, U in data["controls"].items():
-            if k not in controls.controls or U.shape != controls.controls[k].shape:
-                raise CheckpointError(f"checkpoint {ckpt_path} has a control at step {k} of shape {list(U.shape)} "
-                                      f"that this run does not have")
-            controls.controls[k] = U.to(dtype).clone()
+        load_controls_into(problem.controls, data, ckpt_path)
         solver.load_state_dict(data["solver"])
         done = bool(data["extra"].get("done", False))
     pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
@@ -169,7 +165,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
             if rec.iteration % cfg.logging.image_every == 0:
                 tb.image("frames/final_vs_target", step, pictures_ctx.final_vs_target(final.x, particles.mass))
         tb.scalars(step, values)
-        save_checkpoint(ckpt_path, fp, controls.controls, solver.state_dict(), {"done": False})
+        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": False})
         if progress is not None:
             progress.update(1)
             progress.set_postfix(loss=f"{rec.loss:.4g}", trials=rec.line_search_trials)
@@ -177,20 +173,20 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     result = None
     if not done:
         result = solver.run(problem, callback=on_iteration)
-        save_checkpoint(ckpt_path, fp, controls.controls, solver.state_dict(), {"done": True})
+        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": True})
     if progress is not None:
         progress.close()
     # The animation of the returned controls (the best iterate: solvers never accept an increase for Algorithm 1;
     # for joint optimizers the last iterate is returned and recorded).
     with torch.no_grad():
-        r = sim.rollout(particles, steps, controls, record_every=int(cfg.logging.frames_every))
+        r = sim.rollout(particles, steps, problem.controls, record_every=int(cfg.logging.frames_every))
         total, terms = loss(r.final)
     frames = [pictures_ctx.mass_frame(x, particles.mass) for x in r.frames]
     tb.video("animation/best", iter_offset + solver.iteration, pictures.stack_frames(frames), cfg.logging.fps)
     tb.image("frames/final_vs_target", iter_offset + solver.iteration,
              pictures_ctx.final_vs_target(r.final.x, particles.mass))
     save_controls(os.path.join(out_dir, "controls.pt" if stage == int(cfg.chain) else f"controls_stage{stage}.pt"),
-                  controls, cfg.control.mode)
+                  problem.controls)
     if stage < int(cfg.chain):
         save_state(os.path.join(out_dir, f"final_stage{stage}.npz"), particles, r.final)
     shape_metrics = pictures_ctx.shape_metrics(r.final.x, particles.mass, target_x)

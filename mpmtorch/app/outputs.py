@@ -6,11 +6,12 @@ import json
 import math
 import os
 import tempfile
-from typing import Any
+from typing import Any, Optional
 
 import torch
 
 from ..control.checkpoint import atomic_torch_save
+from ..control.controls import Controls, FControl
 from ..physics.particles import Particles, State
 from ..shapes.pointcloud_io import save_particles
 
@@ -54,13 +55,30 @@ def save_state(path: str, particles: Particles, state: State) -> None:
     save_particles(path, particles.with_state(state.detach()), Jp=None if state.Jp is None else state.Jp.detach())
 
 
-def save_controls(path: str, controls, mode: str) -> None:
-    atomic_torch_save({"mode": mode, "controls": {int(k): v.detach().cpu() for k, v in controls.controls.items()}},
-                      path)
+CONTROLS_FORMAT = "mpmtorch-controls"
+CONTROLS_VERSION = 2
 
 
-def load_controls(path: str) -> tuple[str, dict]:
-    """(mode, {step: U}) from a controls.pt or a run directory holding one."""
+def save_controls(path: str, controls, mode: Optional[str] = None) -> None:
+    """Write ``controls`` (any Control, or several in a Controls) as their state_dict. ``mode`` is ignored (the F
+    control carries its own); it stays for callers of the version-1 signature."""
+    atomic_torch_save({"format": CONTROLS_FORMAT, "version": CONTROLS_VERSION,
+                       "controls": Controls.of(controls).state_dict()}, path)
+
+
+def _cast(obj, dtype):
+    if isinstance(obj, torch.Tensor):
+        return obj.to(dtype) if obj.is_floating_point() else obj
+    if isinstance(obj, dict):
+        return {k: _cast(v, dtype) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_cast(v, dtype) for v in obj)
+    return obj
+
+
+def load_controls(path: str, dtype: Optional[torch.dtype] = None) -> Controls:
+    """The controls of a controls.pt, or of a run directory holding one (floating tensors cast to ``dtype`` if
+    given). Files written before control kinds (``{"mode", "controls": {step: U}}``) load as one F control."""
     if os.path.isdir(path):
         path = os.path.join(path, "controls.pt")
     if not os.path.exists(path):
@@ -69,6 +87,18 @@ def load_controls(path: str) -> tuple[str, dict]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise ValueError(f"controls file {path} cannot be read ({type(exc).__name__}: {exc})") from None
-    if not isinstance(data, dict) or "controls" not in data or "mode" not in data:
+    if not isinstance(data, dict) or "controls" not in data:
         raise ValueError(f"{path} is not an mpmtorch controls file")
-    return data["mode"], {int(k): v for k, v in data["controls"].items()}
+    if dtype is not None:
+        data = _cast(data, dtype)
+    if data.get("format") != CONTROLS_FORMAT:
+        if "mode" not in data:
+            raise ValueError(f"{path} is not an mpmtorch controls file")
+        return Controls([FControl({int(k): v for k, v in data["controls"].items()}, data["mode"])])
+    if data.get("version") != CONTROLS_VERSION:
+        raise ValueError(f"controls file {path} has format version {data.get('version')}; this mpmtorch reads "
+                         f"version {CONTROLS_VERSION} and the unversioned F-control files before it")
+    try:
+        return Controls.from_state_dict(data["controls"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"controls file {path} cannot be rebuilt: {exc}") from None

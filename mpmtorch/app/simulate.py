@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..control.controls import ControlSchedule
+from ..control.controls import FControl
 from . import build
 from . import pictures
 from .config import ConfigError, validate_common
@@ -42,17 +42,17 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     if cfg.controls_from and cfg.set_F is not None:
         raise ConfigError("config keys 'controls_from' and 'set_F' exclude each other; give one")
     if cfg.controls_from:
-        mode, ctrl = load_controls(os.path.expanduser(cfg.controls_from))
-        bad = [k for k, U in ctrl.items() if U.shape[0] != particles.n]
+        controls = load_controls(os.path.expanduser(cfg.controls_from), dtype=dtype)
+        bad = [U for U in controls.parameters() if U.shape[0] != particles.n]
         if bad:
-            raise ConfigError(f"controls_from={cfg.controls_from}: its controls are for {ctrl[bad[0]].shape[0]} "
+            raise ConfigError(f"controls_from={cfg.controls_from}: its controls are for {bad[0].shape[0]} "
                               f"particles but this scene has {particles.n}; use the morph run's scene settings")
-        controls = ControlSchedule({k: U.to(dtype) for k, U in ctrl.items() if k < steps}, mode)
+        # Control steps past the horizon never act.
     elif cfg.set_F is not None:
         if len(cfg.set_F) != 4:
             raise ConfigError(f"config key 'set_F': needs 4 entries [F00, F01, F10, F11], got {list(cfg.set_F)}")
         U = torch.tensor(list(cfg.set_F), dtype=dtype).reshape(1, 2, 2).expand(particles.n, 2, 2).contiguous()
-        controls = ControlSchedule({0: U}, "set")
+        controls = FControl({0: U}, "set")
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
     save_state(os.path.join(out_dir, "initial.npz"), particles, particles.initial_state())
     t0 = time.perf_counter()
@@ -73,7 +73,7 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     metrics = {"steps": steps, "dt": sim.dt, "wall_time_s": wall, "ms_per_step": 1e3 * wall / max(steps, 1),
                "n_particles": particles.n, "total_mass": float(m.sum()),
                "momentum": [float(v) for v in (m[:, None] * r.final.v).sum(0)],
-               "controls": None if controls is None else controls.mode, "threads": torch.get_num_threads()}
+               "controls": None if controls is None else controls.describe(), "threads": torch.get_num_threads()}
     write_json(os.path.join(out_dir, "metrics.json"), metrics)
     return metrics
 
