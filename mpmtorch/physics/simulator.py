@@ -441,8 +441,9 @@ class Simulator(nn.Module):
             return (s.x, s.v, s.C, s.F) + tuple(s.plastic[k] for k in names), b
 
         tensors = (state.x, state.v, state.C, state.F) + tuple(state.plastic[k] for k in names)
-        outs, body = checkpoint(run, *tensors, use_reentrant=False)
-        return State(*outs[:4], plastic=dict(zip(names, outs[4:]))), body
+        # A new name for the body out: ``run`` recomputes from the body in (the closure over ``body``).
+        outs, body_out = checkpoint(run, *tensors, use_reentrant=False)
+        return State(*outs[:4], plastic=dict(zip(names, outs[4:]))), body_out
 
     def _check_inside(self, state: State, step: int, last_good: State) -> None:
         lo_m, hi_m = margins(self.order)
