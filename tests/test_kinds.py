@@ -403,3 +403,31 @@ def test_controls_files_old_and_new(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="cannot be read"):
         load_controls(str(tmp_path / "bad.pt"))
+
+
+# ------------------------------------------------------------------------------------------------ docs and configs
+
+
+def test_readme_extending_example_runs():
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Extending mpmtorch", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    ns: dict = {}
+    exec(compile(blocks[1], "README.md", "exec"), ns)  # the usage block
+    assert bool(torch.isfinite(ns["final"].x).all())
+    file_src = (ROOT / "mpmtorch" / "physics" / "materials_stvk.py").read_text()
+    assert "class StVenantKirchhoff(Material):" in blocks[0] and "class StVenantKirchhoff(Material):" in file_src
+
+
+def test_stvk_config_and_fcontrol_every_instantiate():
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "mpmtorch" / "configs" / "material" / "stvk.yaml")
+    assert isinstance(instantiate(cfg), StVenantKirchhoff)
+    make = instantiate({"_target_": "mpmtorch.control.FControl.every", "_partial_": True, "stride": 10,
+                        "mode": "multiply", "requires_grad": False})
+    c = make(steps=30, n=4)
+    assert isinstance(c, FControl) and c.steps == [0, 10, 20] and c.mode == "multiply"
