@@ -193,11 +193,17 @@ def test_several_controls_together_and_as_a_list():
     b = FControl({10: torch.eye(2, dtype=f64) + 0.01 * torch.randn(N, 2, 2, dtype=f64, generator=gen)}, "multiply")
     with pytest.raises(ValueError, match="distinct"):
         Controls([a, b])
+    both = Controls([a, FControl(b.controls, "multiply", name="F2")])
+    assert both.steps == [0, 10] and both.parameters() == [a.get(0), b.get(10)]
+    assert both.parameters_at(10) == [b.get(10)] and both["F2"].mode == "multiply"
     s = sim()
     with torch.no_grad():
         as_list = s.rollout(p, 20, [a, b]).final
         chained = s.rollout(p, 10, b, state=s.rollout(p, 10, a).final, start_step=10).final
-    assert torch.equal(as_list.x, chained.x)
+        collected = s.rollout(p, 20, both).final
+    assert torch.equal(as_list.x, chained.x) and torch.equal(collected.x, chained.x)
+    rebuilt = Controls.from_state_dict(both.state_dict())
+    assert [c.name for c in rebuilt] == ["F", "F2"] and rebuilt["F2"].mode == "multiply"
     with pytest.raises(TypeError, match="act"):
         s.rollout(p, 2, {0: torch.zeros(N, 2, 2, dtype=f64)})
 

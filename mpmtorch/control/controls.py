@@ -138,10 +138,10 @@ class FControl(Control):
 
     kind = "F"
 
-    def __init__(self, controls: Mapping[int, torch.Tensor], mode: str = "add"):
+    def __init__(self, controls: Mapping[int, torch.Tensor], mode: str = "add", name: str = "F"):
         if mode not in CONTROL_MODES:
             raise ValueError(f"ControlSchedule: mode must be one of {CONTROL_MODES}, got {mode!r}")
-        self.mode = mode
+        self.mode, self._name = mode, str(name)
         self.controls = {int(k): U for k, U in controls.items()}
         for step, U in self.controls.items():
             if int(step) < 0:
@@ -160,6 +160,10 @@ class FControl(Control):
             U = neutral_control(n, mode, dtype, device)
             ctrl[t] = U.requires_grad_(requires_grad)
         return cls(ctrl, mode)
+
+    @property
+    def name(self) -> str:
+        return self._name
 
     @property
     def steps(self) -> list[int]:
@@ -183,7 +187,7 @@ class FControl(Control):
         return [neutral_control(U.shape[0], self.mode, U.dtype, U.device)]
 
     def state_dict(self) -> dict:
-        return {"kind": self.kind, "mode": self.mode,
+        return {"kind": self.kind, "name": self._name, "mode": self.mode,
                 "controls": {int(k): U.detach().cpu() for k, U in self.controls.items()}}
 
     def load_state_dict(self, sd: Mapping) -> None:
@@ -196,7 +200,7 @@ class FControl(Control):
 
     @classmethod
     def from_state_dict(cls, sd: Mapping) -> "FControl":
-        return cls({int(k): U for k, U in sd["controls"].items()}, sd.get("mode", "add"))
+        return cls({int(k): U for k, U in sd["controls"].items()}, sd.get("mode", "add"), sd.get("name", "F"))
 
     def describe(self) -> str:
         return self.mode
