@@ -133,6 +133,13 @@ def test_material_hooks_are_declared_not_inferred():
     assert not (b.torch_groups or b.harden_groups or b.project_groups or b.reset_groups or b.plastic_state)
 
 
+def test_a_state_without_the_plastic_state_is_refused():
+    p = body()
+    with pytest.raises(ValueError, match=r"lacks the plastic state \['Jp'\] that material Snow carries"):
+        sim([Snow()]).rollout(p, 1, state=p.initial_state())
+    assert sim([Snow()]).rollout(p, 1, state=p.initial_state(plastic=True)).final.Jp is not None
+
+
 def test_stvk_rest_state_has_zero_stress():
     m = StVenantKirchhoff()
     n = 7

@@ -7,9 +7,9 @@ act at the start of their step through ``act(step, state, body) -> (state, body)
 protocol; mpmtorch.control defines F and material-parameter controls): the physics layer knows no control kind.
 
 Memory (DESIGN.md): under ``torch.no_grad()`` nothing is kept per step. With gradients, each step keeps only its
-particle inputs (x, v, C, F, stress; the plastic state, e.g. Jp, where a used material carries one); the grid is recomputed inside the backward.
-``checkpoint_every=K`` keeps one state per K steps and recomputes the segment in the backward (O(T/K + K) memory for
-one extra forward).
+particle inputs (x, v, C, F, stress; the plastic state, e.g. Jp, where a used material carries one); the grid is
+recomputed inside the backward. ``checkpoint_every=K`` keeps one state per K steps and recomputes the segment in the
+backward (O(T/K + K) memory for one extra forward).
 
 Example::
 
