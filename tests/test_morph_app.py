@@ -210,6 +210,24 @@ def test_simulate_fig2_set_F_and_replay(tmp_path):
     assert run_simulate(cfg, str(tmp_path / "replay"))["controls"] == "add"
 
 
+def test_simulate_replays_a_file_with_another_control_kind(tmp_path):
+    """controls.pt holds any control kinds: a morph run's F controls plus a material control replay together."""
+    from mpmtorch import Controls, MaterialControl
+    from mpmtorch.app.outputs import save_controls
+
+    morph = str(tmp_path / "m")
+    run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false"]), morph)
+    cfg = _compose(["sim.n_cells=16", "sim.steps=20", f"controls_from={morph}", "logging.render_px=64"],
+                   name="simulate")
+    run_simulate(cfg, str(tmp_path / "F_only"))
+    particles = build.make_particles(cfg.scene, cfg.material, build.make_grid(cfg.sim), torch.float64, 0)
+    stiffer = MaterialControl(particles.E, particles.nu, {5: torch.full((particles.n, 2), 0.5, dtype=torch.float64)})
+    save_controls(os.path.join(morph, "controls.pt"), Controls([*load_controls(morph), stiffer]))
+    assert run_simulate(cfg, str(tmp_path / "both"))["controls"] == "add, material"
+    x_f, x_both = (np.load(tmp_path / d / "final.npz")["x"] for d in ("F_only", "both"))
+    assert x_f.shape == x_both.shape and not np.array_equal(x_f, x_both)
+
+
 @pytest.mark.parametrize("launcher", ["basic", "joblib"])
 def test_multirun_sweep_runs_locally(tmp_path, launcher):
     import subprocess
