@@ -20,7 +20,7 @@ from mpmtorch.app.config import (BODY_SCHEMAS, MATERIAL_SCHEMAS, SOLVER_SCHEMAS,
                                  validate, validate_common)
 from mpmtorch.shapes.pointcloud_io import save_particles
 from mpmtorch.app.morph import run_morph
-from mpmtorch.app.outputs import RunDirectoryError
+from mpmtorch.app.outputs import RunDirectoryError, load_controls
 from mpmtorch.app.simulate import run_simulate
 from mpmtorch.control.checkpoint import CheckpointError
 
@@ -297,11 +297,11 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
         run_morph(_compose(over), cut)
     monkeypatch.setattr(morph_app, "save_checkpoint", real_save)
     run_morph(_compose(over + ["resume=true"]), cut)
-    a = torch.load(os.path.join(full, "controls.pt"), weights_only=True)["controls"]
-    b = torch.load(os.path.join(cut, "controls.pt"), weights_only=True)["controls"]
-    assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    a, b = (load_controls(os.path.join(d, "controls.pt")) for d in (full, cut))
+    assert a.steps == b.steps
+    for k in a.steps:
+        for u, w in zip(a.parameters_at(k), b.parameters_at(k)):
+            assert torch.equal(u, w), k
     ma, mb = (json.load(open(os.path.join(d, "metrics.json"))) for d in (full, cut))
     assert ma["iterations"] == mb["iterations"] == 4
     assert ma["loss"] == mb["loss"]
@@ -356,6 +356,24 @@ def test_simulate_fig2_set_F_and_replay(tmp_path):
     cfg = _compose(["sim.n_cells=16", "sim.steps=20", f"controls_from={morph}", "logging.render_px=64"],
                    name="simulate")
     assert run_simulate(cfg, str(tmp_path / "replay"))["controls"] == "add"
+
+
+def test_simulate_replays_a_file_with_another_control_kind(tmp_path):
+    """controls.pt holds any control kinds: a morph run's F controls plus a material control replay together."""
+    from mpmtorch import Controls, MaterialControl
+    from mpmtorch.app.outputs import save_controls
+
+    morph = str(tmp_path / "m")
+    run_morph(_compose(TINY + ["optim.max_iterations=1", "logging.tensorboard=false"]), morph)
+    cfg = _compose(["sim.n_cells=16", "sim.steps=20", f"controls_from={morph}", "logging.render_px=64"],
+                   name="simulate")
+    run_simulate(cfg, str(tmp_path / "F_only"))
+    particles = build.make_particles(cfg.scene, cfg.material, build.make_grid(cfg.sim), torch.float64, 0)
+    stiffer = MaterialControl(particles.E, particles.nu, {5: torch.full((particles.n, 2), 0.5, dtype=torch.float64)})
+    save_controls(os.path.join(morph, "controls.pt"), Controls([*load_controls(morph), stiffer]))
+    assert run_simulate(cfg, str(tmp_path / "both"))["controls"] == "add, material"
+    x_f, x_both = (np.load(tmp_path / d / "final.npz")["x"] for d in ("F_only", "both"))
+    assert x_f.shape == x_both.shape and not np.array_equal(x_f, x_both)
 
 
 @pytest.mark.parametrize("launcher", ["basic", "joblib"])

@@ -14,14 +14,14 @@ from typing import Callable
 from ..control import controls as _controls
 from ..control import losses as _losses
 from ..control.solvers import Algorithm1, JointOptimizer
-from ..physics.materials import Material
+from ..physics.materials import Material, TorchStress
 from ..shapes import primitives as _shp
 from ..shapes.images import image_shape
 from ..shapes.pointcloud_io import load_particles
 
 # The F control every option of the `control` group builds (a partial: the horizon and particle count come at run
-# time). The F-control protocol of mpmtorch.control replaces this name with mpmtorch.control.FControl.every.
-F_CONTROL_TARGET = "mpmtorch.control.ControlSchedule.every"
+# time).
+F_CONTROL_TARGET = "mpmtorch.control.FControl.every"
 
 
 def target_name(obj: Callable) -> str:
@@ -42,10 +42,13 @@ def _subclasses(cls: type) -> list[type]:
 
 
 def materials() -> dict[str, type]:
-    """The built-in materials (those with a compiled stress kernel), by snake-case class name: ``fixed_corotated``,
-    ``neo_hookean``, ``fluid``, ``snow``. A torch-defined stress (``TorchStress``) needs a callable, not a config."""
-    return {_snake(c.__name__): c for c in _subclasses(Material)
-            if c.kernel_id is not None and c.__module__ == Material.__module__}
+    """The library's configurable materials by option name: the snake-case class name (``fixed_corotated``,
+    ``neo_hookean``, ``fluid``, ``snow``) or a class's own ``config_name`` (``stvk``). Every Material subclass
+    defined in mpmtorch.physics counts, except ``TorchStress``, which needs a callable rather than a config."""
+    from ..physics import materials_stvk  # noqa: F401  (defines a subclass: the README's extension example)
+
+    return {getattr(c, "config_name", None) or _snake(c.__name__): c for c in _subclasses(Material)
+            if c.__module__.startswith("mpmtorch.physics.") and c is not TorchStress}
 
 
 # Regions of the plane (factories returning a Shape); `holes` is the disk with holes of the report's genus scenes.
