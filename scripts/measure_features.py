@@ -2,7 +2,7 @@
 
     python scripts/measure_features.py [--steps 100] [--grid 64] [--repeats 5] [--threads 1] [--dtype float32]
 
-The scene is the step benchmark's elastic disk (mpmtorch.bench.step: radius 0.15, 4 particles per cell, ~1.2k
+The scene is the step benchmark's elastic disk (mpmtorch.bench.scenes.disk_particles: radius 0.15, 4 particles per cell, ~1.2k
 particles on a 64-cell grid, dt = stable_dt). Configurations:
 
   plain            fixed-corotated, no gravity, no drag, no controls, no plasticity, no checkpointing
@@ -34,7 +34,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from mpmtorch import ControlSchedule, FixedCorotated, Particles, Simulator, Snow, TorchStress
 from mpmtorch.ops import reference
-from mpmtorch.bench.step import SavedBytes, disk_particles
+from mpmtorch.bench.meters import SavedBytes
+from mpmtorch.bench.scenes import disk_particles
 
 
 class ScaledCorotated(nn.Module):

@@ -2,7 +2,7 @@
 
     python scripts/measure_memory.py [--steps 100] [--grid 64] [--threads 1]
 
-The scene is the step benchmark's elastic disk (mpmtorch.bench.step: radius 0.15, 4 particles per cell, ~1.2k
+The scene is the step benchmark's elastic disk (mpmtorch.bench.scenes.disk_particles: radius 0.15, 4 particles per cell, ~1.2k
 particles on a 64-cell grid, gravity, slip walls, dt = stable_dt). "stored" is the sum of the unique storages
 (deduplicated by data_ptr) of every tensor autograd saves during the forward rollout, captured with
 torch.autograd.graph.saved_tensors_hooks. With checkpoint_every = K, the forward stores only each segment's input
@@ -18,7 +18,8 @@ import argparse
 import torch
 
 from mpmtorch import FixedCorotated, Simulator
-from mpmtorch.bench.step import SavedBytes, disk_particles
+from mpmtorch.bench.meters import SavedBytes
+from mpmtorch.bench.scenes import disk_particles
 
 
 def measure(n_cells: int, steps: int, dtype: torch.dtype, checkpoint_every: int) -> dict:

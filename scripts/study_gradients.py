@@ -25,9 +25,9 @@ import time
 
 import torch
 
+from mpmtorch.bench.machine import banner as machine_banner, machine_info
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from study_common import machine_info  # noqa: E402  (scripts/ is not a package)
 OUT_DIR = os.path.join(REPO, "docs", "study")
 CONFIG_DIR = os.path.join(REPO, "mpmtorch", "configs")
 HORIZONS = (25, 50, 100, 200, 400, 800)
@@ -39,10 +39,7 @@ QUIET = ["logging=quiet", "logging.image_every=1000000", "logging.frames_every=1
 
 
 def banner(info: dict) -> str:
-    return (f"{info.get('build', '')}; machine: {info['cores']}-core CPU ({info['cpu']}), torch {info['torch']}, "
-            f"python {info['python']}, "
-            f"{info['threads']} thread (torch.set_num_threads(1)), load average at start "
-            f"{', '.join(f'{x:.1f}' for x in info['load_avg'])}")
+    return machine_banner(info, f"{info['threads']} thread (torch.set_num_threads(1))")
 
 
 def compose(overrides):

@@ -40,9 +40,10 @@ import time
 
 import torch
 
+from mpmtorch.bench.machine import banner as machine_banner, machine_info
+from mpmtorch.bench.scenes import random_disk_points
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from study_common import machine_info  # noqa: E402  (scripts/ is not a package)
 OUT_DIR = os.path.join(REPO, "docs", "study")
 RADIUS = 0.3
 # Forward rollouts are timed over about this many seconds each (at least 2 steps).
@@ -51,10 +52,7 @@ BACKWARD_BUDGET_S = 1.5
 
 
 def banner(info: dict) -> str:
-    return (f"{info.get('build', '')}; machine: {info['cores']}-core CPU ({info['cpu']}), torch {info['torch']}, "
-            f"python {info['python']}, "
-            f"torch.set_num_threads(1) in every measurement process, load average at start "
-            f"{', '.join(f'{x:.1f}' for x in info['load_avg'])}")
+    return machine_banner(info, "torch.set_num_threads(1) in every measurement process")
 
 
 def _rss_mb() -> float:
@@ -75,15 +73,9 @@ def make_scene(n_particles: int, n_cells: int, dtype=torch.float64, ppc: float =
         p = shapes.sample_particles(shapes.disk((0.5, 0.5), 2 * RADIUS), grid.dx, ppc=ppc, E=100.0, nu=0.3,
                                     dtype=dtype)
     else:
-        g = torch.Generator().manual_seed(0)
-        r = RADIUS * torch.sqrt(torch.rand(n_particles, generator=g, dtype=torch.float64))
-        th = 2 * math.pi * torch.rand(n_particles, generator=g, dtype=torch.float64)
-        x = torch.stack([0.5 + r * torch.cos(th), 0.5 + r * torch.sin(th)], 1).to(dtype)
-        if not random_order:
-            # Row by row over the cells, like the app's lattice sampler: neighbours in memory are neighbours in
-            # space, so the scatter and gather stay in cache (random order is ~4x slower at 1e6 particles).
-            cell = torch.floor(x[:, 1] * n_cells) * (n_cells + 1) + torch.floor(x[:, 0] * n_cells)
-            x = x[torch.argsort(cell)].contiguous()
+        # Row by row over the cells unless random_order, like the app's lattice sampler (see random_disk_points).
+        x = random_disk_points(n_particles, RADIUS, (0.5, 0.5), torch.Generator().manual_seed(0),
+                               sort_cells=None if random_order else n_cells).to(dtype)
         area = math.pi * RADIUS**2
         p = mpmtorch.Particles.uniform(x, density=1.0, vol_per_particle=area / n_particles, E=100.0, nu=0.3)
     omega = 0.5

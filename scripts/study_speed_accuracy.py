@@ -44,9 +44,9 @@ from types import SimpleNamespace
 import torch
 from omegaconf import OmegaConf
 
+from mpmtorch.bench.machine import banner as machine_banner, build_stamp, machine_info
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from study_common import build_stamp, machine_info  # noqa: E402  (scripts/ is not a package)
 STUDY_DIR = os.path.join(REPO, "experiments", "study")
 SETTINGS = os.path.join(STUDY_DIR, "speed_accuracy.yaml")
 OUT_DIR = os.path.join(REPO, "docs", "study")
@@ -63,10 +63,7 @@ def _extension_stamp(build: str) -> str:
 
 
 def banner(info: dict) -> str:
-    return (f"{info.get('build', '')}; machine: {info['cores']}-core CPU ({info['cpu']}), torch {info['torch']}, "
-            f"python {info['python']}, "
-            f"{info['threads']} thread per job (sim.threads=1, OMP_NUM_THREADS=1), load average at start "
-            f"{', '.join(f'{x:.1f}' for x in info['load_avg'] or ())}")
+    return machine_banner(info, f"{info['threads']} thread per job (sim.threads=1, OMP_NUM_THREADS=1)")
 
 
 def _child_env() -> dict:

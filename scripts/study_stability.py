@@ -32,9 +32,9 @@ import warnings
 
 import torch
 
+from mpmtorch.bench.machine import banner as machine_banner, machine_info
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from study_common import machine_info  # noqa: E402  (scripts/ is not a package)
 OUT_DIR = os.path.join(REPO, "docs", "study")
 STEPS = 300
 ENERGY_GROWTH_LIMIT = 1.5
@@ -47,9 +47,7 @@ OMEGA = 0.5
 
 
 def banner(info: dict) -> str:
-    return (f"{info.get('build', '')}; machine: {info['cores']}-core CPU ({info['cpu']}), torch {info['torch']}, "
-            f"python {info['python']}, "
-            f"{info['threads']} thread")
+    return machine_banner(info, f"{info['threads']} thread", load=False)
 
 
 def make_body(dtype, E=100.0, nu=0.3, n_cells=32, ppc=4.0):

@@ -15,6 +15,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import mpmtorch
+from mpmtorch.bench.meters import SavedBytes
 from mpmtorch import (ControlSchedule, FixedCorotated, Fluid, Grid, NeoHookean, Particles, Simulator, Snow,
                       TorchStress, Walls)
 
@@ -31,32 +32,6 @@ def disk(n: int = 80, center=(0.5, 0.55), radius: float = 0.18, seed: int = 0, d
     th = 2 * math.pi * torch.rand(n, dtype=f64, generator=gen)
     r = radius * torch.rand(n, dtype=f64, generator=gen).sqrt()
     return torch.stack([center[0] + r * th.cos(), center[1] + r * th.sin()], 1).to(dtype)
-
-
-class SavedTensors:
-    """Counts the tensors autograd saves for backward and their unique storage bytes (deduplicated by data_ptr)."""
-
-    def __init__(self):
-        self.count = 0
-        self.storages: dict[int, int] = {}
-
-    def pack(self, t):
-        self.count += 1
-        s = t.untyped_storage()
-        self.storages[s.data_ptr()] = s.nbytes()
-        return t
-
-    @property
-    def nbytes(self) -> int:
-        return sum(self.storages.values())
-
-    def __enter__(self):
-        self._hooks = torch.autograd.graph.saved_tensors_hooks(self.pack, lambda t: t)
-        self._hooks.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        self._hooks.__exit__(*exc)
 
 
 # ------------------------------------------------------------------------------------------------ README
@@ -108,7 +83,7 @@ def test_no_grad_rollout_keeps_nothing(checkpoint_every):
     p, controls = scene()
     sim = Simulator(GRID, dt=5e-4, gravity=(0, -9.8))
     alive = []
-    with torch.no_grad(), SavedTensors() as saved:
+    with torch.no_grad(), SavedBytes() as saved:
         out = sim.rollout(p, 50, controls=controls, checkpoint_every=checkpoint_every,
                           on_step=lambda t, s: alive.append(weakref.ref(s.x)))
     assert saved.count == 0
@@ -130,14 +105,14 @@ def test_rollout_with_grad_keeps_only_particle_state():
     p, _ = scene()
     sim = Simulator(GRID, dt=5e-4, gravity=(0, -9.8))
     steps = 40
-    with SavedTensors() as saved:
+    with SavedBytes() as saved:
         out = sim.rollout(p, steps)
     per_particle_step = saved.nbytes / (p.n * steps)
     assert per_particle_step <= 16 * 8 * 1.05, per_particle_step  # float64
     out.final.x.sum().backward()
     # Checkpointing every 10 steps keeps one state per segment (plus one segment while it is recomputed).
     p, _ = scene()
-    with SavedTensors() as saved_ck:
+    with SavedBytes() as saved_ck:
         sim.rollout(p, steps, checkpoint_every=10)
     assert saved_ck.nbytes < saved.nbytes / 4
 
@@ -161,7 +136,7 @@ def per_step_ops(sim, p, controls, grad: bool) -> tuple[Counter, int]:
         q = Particles(**{k: getattr(p, k) for k in ("x", "mass", "vol", "E", "nu", "material")})
         q.x = p.x.detach().clone().requires_grad_(grad)
         with torch.set_grad_enabled(grad), DispatchedOps() as ops:
-            with SavedTensors() as saved:
+            with SavedBytes() as saved:
                 final = sim.rollout(q, steps, controls=controls).final
             if grad:
                 final.x.sum().backward()

@@ -46,6 +46,8 @@ import torch
 from ..ops import extension as _extension
 from ..ops import functions as _ops
 from ..ops.functions import BACKENDS
+from .meters import SavedBytes
+from .scenes import random_disk_points
 
 __all__ = ["BENCHMARKS", "Case", "Scene", "make_scene", "register", "run", "main"]
 
@@ -96,9 +98,7 @@ def make_scene(n: int, res: int, dtype: torch.dtype = torch.float32, device: str
                seed: int = 0) -> Scene:
     gen = torch.Generator().manual_seed(seed)
     dx = 1.0 / res
-    r = DISK_RADIUS * torch.sqrt(torch.rand(n, generator=gen, dtype=torch.float64))
-    theta = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
-    x = torch.stack([DISK_CENTRE[0] + r * torch.cos(theta), DISK_CENTRE[1] + r * torch.sin(theta)], dim=1)
+    x = random_disk_points(n, DISK_RADIUS, DISK_CENTRE, gen)
     area = math.pi * DISK_RADIUS**2
     rho = 1.0
     eye = torch.eye(2, dtype=torch.float64)
@@ -299,25 +299,13 @@ def _time_ms(call: Callable[[], object], device: torch.device, repeats: int | No
     return statistics.median(times), repeats
 
 
-def _storage_key(t: torch.Tensor):
-    st = t.untyped_storage()
-    return (t.device.type, st.data_ptr(), st.nbytes())
-
-
 def _held_bytes(fn, leaves) -> int:
     """Bytes of the tensors autograd saves for the backward plus the outputs (each storage once)."""
-    held: dict[tuple, int] = {}
-
-    def pack(t: torch.Tensor):
-        if t.device.type != "meta":
-            held[_storage_key(t)] = t.untyped_storage().nbytes()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with SavedBytes() as held:
         outs = _as_tuple(fn(*leaves))
     for o in outs:
-        held[_storage_key(o)] = o.untyped_storage().nbytes()
-    return sum(held.values())
+        held.add(o)
+    return held.nbytes
 
 
 @dataclass

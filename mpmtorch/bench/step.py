@@ -1,7 +1,7 @@
 """Step benchmark: a whole rollout of an elastic disk, forward (no_grad) and forward + backward, per backend.
 
-The scene: a disk of radius 0.15 in the unit square, sampled on a lattice of spacing dx / 2 (4 particles per cell:
-~1.2k particles on a 64-cell grid, ~4.6k on 128), fixed-corotated with E = 1e3, nu = 0.3, density 1, gravity
+The scene (mpmtorch.bench.scenes.disk_particles): a disk of radius 0.15 in the unit square, sampled on a lattice of
+spacing dx / 2 (4 particles per cell: ~1.2k particles on a 64-cell grid, ~4.6k on 128), fixed-corotated with E = 1e3, nu = 0.3, density 1, gravity
 (0, -9.8), slip walls 3 nodes thick, dt = Simulator.stable_dt (CFL 0.5). The loss of the backward pass is
 sum(w * x_T) + sum(w_F * F_T) with fixed random weights.
 
@@ -14,7 +14,7 @@ Every row reports
                 storages of every saved tensor (torch.autograd.graph.saved_tensors_hooks, deduplicated by data_ptr).
                 It is the memory that grows with T; the transient per-step scratch (grids) is not included.
 
-``python -m mpmtorch.bench_step --grids 128 --threads 1`` prints a table with the reference / compiled ratio;
+``python -m mpmtorch.bench.step --grids 128 --threads 1`` prints a table with the reference / compiled ratio;
 ``--json`` prints one JSON object per row instead.
 """
 
@@ -22,63 +22,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from typing import Optional, Sequence
 
 import torch
 
-from ..physics.grid import Grid
 from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
+from .meters import SavedBytes, median_ms
+from .scenes import disk_particles
 
-DISK_RADIUS = 0.15
-PARTICLES_PER_CELL = 4
-E_DEFAULT, NU_DEFAULT = 1e3, 0.3
 WARMUP_STEPS = 3
-
-
-def disk_particles(n_cells: int, radius: float = DISK_RADIUS, center: Sequence[float] = (0.5, 0.5),
-                   ppc: int = PARTICLES_PER_CELL, dtype: torch.dtype = torch.float64, E: float = E_DEFAULT,
-                   nu: float = NU_DEFAULT) -> tuple[Grid, Particles]:
-    """A Grid.square(n_cells) and a disk sampled on a regular lattice with ``ppc`` particles per cell (a square
-    number: spacing dx / sqrt(ppc)); each particle's volume is dx^2 / ppc and its density 1."""
-    grid = Grid.square(n_cells)
-    k = int(round(ppc ** 0.5))
-    if k * k != ppc:
-        raise ValueError(f"disk_particles: ppc must be a square number, got {ppc}")
-    h = grid.dx / k
-    ticks = torch.arange(h / 2, 1.0, h, dtype=torch.float64)
-    gx, gy = torch.meshgrid(ticks, ticks, indexing="ij")
-    pts = torch.stack([gx.reshape(-1), gy.reshape(-1)], 1)
-    pts = pts[(pts - torch.tensor(center, dtype=torch.float64)).norm(dim=1) < radius]
-    body = Particles.uniform(pts.to(dtype).contiguous(), 1.0, grid.dx ** 2 / ppc, E, nu)
-    return grid, body
-
-
-class SavedBytes:
-    """Unique storage bytes of the tensors autograd saves while active (deduplicated by data_ptr)."""
-
-    def __init__(self):
-        self.storages: dict[int, int] = {}
-
-    def _pack(self, t: torch.Tensor) -> torch.Tensor:
-        s = t.untyped_storage()
-        self.storages[s.data_ptr()] = s.nbytes()
-        return t
-
-    @property
-    def nbytes(self) -> int:
-        return sum(self.storages.values())
-
-    def __enter__(self) -> "SavedBytes":
-        self._ctx = torch.autograd.graph.saved_tensors_hooks(self._pack, lambda t: t)
-        self._ctx.__enter__()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._ctx.__exit__(*exc)
 
 
 def _loss_weights(body: Particles) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,17 +60,6 @@ def _forward_backward(sim: Simulator, body: Particles, steps: int, weights, save
     return x.grad
 
 
-def _median_ms(fn, repeats: int) -> tuple[float, float]:
-    """Median wall-clock and median process-CPU milliseconds of ``repeats`` calls."""
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append((time.perf_counter() - w) * 1e3)
-        cpu.append((time.process_time() - c) * 1e3)
-    return statistics.median(wall), statistics.median(cpu)
-
-
 def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: Optional[int] = None,
                    repeats: int = 3, dtype: torch.dtype = torch.float32,
                    backends: Sequence[str] = ("compiled", "reference")) -> list[dict]:
@@ -139,8 +82,8 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
                 sim = Simulator(grid, [FixedCorotated()], dt=dt, gravity=(0.0, -9.8), backend=backend)
                 _forward(sim, body, WARMUP_STEPS)
                 _forward_backward(sim, body, WARMUP_STEPS, weights)
-                fwd, fwd_cpu = _median_ms(lambda: _forward(sim, body, steps), repeats)
-                fb, fb_cpu = _median_ms(lambda: _forward_backward(sim, body, steps, weights), repeats)
+                fwd, fwd_cpu = median_ms(lambda: _forward(sim, body, steps), repeats)
+                fb, fb_cpu = median_ms(lambda: _forward_backward(sim, body, steps, weights), repeats)
                 saved = SavedBytes()
                 _forward_backward(sim, body, steps, weights, saved)
                 rows.append({
