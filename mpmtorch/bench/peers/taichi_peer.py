@@ -174,11 +174,10 @@ class TaichiRunner:
         self._rollout = rollout
 
     def _reset(self) -> None:
+        # v[0] and C[0] stay as created (zero: the body starts at rest); the rollout writes only steps 1..T.
         f = self._fields
         f["loss_grid"].fill(0)
         f["loss"][None] = 0
-        f["v"].fill(0)
-        f["C"].fill(0)
 
     def forward(self) -> float:
         self._reset()
