@@ -112,8 +112,6 @@ def timing(scene: PeerScene, runners: dict, threads: int, repeats: int, dtype: s
         times = {name: {"fwd": [], "fb": []} for name in built}
         for _ in range(repeats):
             for name, r in built.items():
-                if name == "taichi" or name == "mpmtorch":
-                    torch.set_num_threads(threads)
                 times[name]["fwd"].append(time_ms(r.forward))
                 times[name]["fb"].append(time_ms(r.forward_backward))
     finally:
