@@ -1,0 +1,539 @@
+"""``mpmtorch-studio``: the report's interactive program in the browser (NiceGUI).
+
+    mpmtorch-studio                                  # http://127.0.0.1:8080, runs under ./outputs
+    mpmtorch-studio --port 8090 --outputs runs       # --host 0.0.0.0 to serve other machines
+
+Two tabs. Morph: set up a morph from the config groups (or uploaded PNGs), see the target over the initial body, run
+the equivalent ``mpmtorch-morph`` command in a background subprocess (Start / Stop / Resume), watch its loss, scrub
+through its frames in three renderings, download its files, open earlier runs. Playground: elastic, snow and fluid
+bodies in a box in real time, pulled toward the pointer by a gravity well.
+
+Every browser tab is a NiceGUI client with its own state (form, process, playground); nothing is shared between
+them but the outputs folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import os
+import time
+from typing import Optional
+
+from . import playground as pgmod
+from . import runs, uploads, views
+
+STATIC_JS = os.path.join(os.path.dirname(__file__), "static", "studio.js")
+POLL_S = 0.5
+# The playground's frame loop aims at this rate and sleeps off any time left in a frame.
+TARGET_FPS = 45
+CANVAS_PX = 512
+
+
+def _register_routes(app, outputs: str, upload_dir: str) -> None:
+    from fastapi import HTTPException
+    from fastapi.responses import FileResponse
+
+    @app.get("/studio/files/{path:path}")
+    def run_file(path: str):
+        found = runs.safe_path(outputs, *path.split("/"))
+        if found is None:
+            raise HTTPException(status_code=404, detail="no such file in the outputs folder")
+        return FileResponse(found, filename=os.path.basename(found))
+
+    @app.get("/studio/uploads/{path:path}")
+    def upload_file(path: str):
+        found = runs.safe_path(upload_dir, *path.split("/"))
+        if found is None:
+            raise HTTPException(status_code=404, detail="no such uploaded file")
+        return FileResponse(found)
+
+
+def build_app(outputs: str, upload_dir: Optional[str] = None):
+    """Register the studio's page and routes with NiceGUI (call once, then ``ui.run``)."""
+    from nicegui import app, ui
+
+    outputs = os.path.abspath(outputs)
+    upload_dir = os.path.abspath(upload_dir or os.path.join(outputs, ".studio_uploads"))
+    os.makedirs(outputs, exist_ok=True)
+    os.makedirs(upload_dir, exist_ok=True)
+    _register_routes(app, outputs, upload_dir)
+    with open(STATIC_JS) as f:
+        script = f.read()
+
+    @ui.page("/")
+    async def index(client):
+        ui.add_head_html(f"<script>{script}</script>")
+        ui.page_title("mpmtorch studio")
+        with ui.header().classes("items-center py-1"):
+            ui.label("mpmtorch studio").classes("text-lg font-bold")
+            with ui.tabs() as tabs:
+                morph_tab = ui.tab("Morph")
+                play_tab = ui.tab("Playground")
+        with ui.tab_panels(tabs, value=morph_tab).classes("w-full"):
+            with ui.tab_panel(morph_tab):
+                morph = MorphPanel(outputs, upload_dir)
+            with ui.tab_panel(play_tab):
+                play = PlaygroundPanel()
+        tabs.on_value_change(lambda e: play.set_visible(e.value == "Playground"))
+        client.on_delete(play.close)
+        await client.connected()
+        play.start()
+        morph.refresh_preview()
+
+
+# ---------------------------------------------------------------------------------------------------- Morph tab
+
+
+class MorphPanel:
+    """One client's Morph tab: the form, the command, the process, progress and the frame viewer."""
+
+    def __init__(self, outputs: str, upload_dir: str):
+        from nicegui import ui
+
+        self.outputs, self.upload_dir = outputs, upload_dir
+        self.images: dict = {}
+        self.process: Optional[runs.MorphProcess] = None
+        self.viewing: Optional[str] = None  # run directory shown in the viewer
+        self.replay: Optional[views.Replay] = None
+        self.replay_key = None
+        self.fields: dict = {}
+        with ui.row().classes("w-full no-wrap items-start gap-4"):
+            with ui.column().classes("w-[30rem] gap-1"):
+                self._form()
+            with ui.column().classes("grow gap-1"):
+                self._viewer()
+        self.timer = ui.timer(POLL_S, self.poll)
+
+    # ------------------------------------------------------------------------ form
+
+    def _select(self, key, options, value, label=None):
+        from nicegui import ui
+
+        w = ui.select(list(options), value=value, label=label or key, on_change=lambda _: self.changed()).classes("w-40")
+        w.props(f"data-testid=sel-{key}")
+        self.fields[key] = w
+        return w
+
+    def _number(self, key):
+        from nicegui import ui
+
+        w = ui.input(key.split(".", 1)[-1], on_change=lambda _: self.changed()).classes("w-28").props(
+            f"dense data-testid=num-{key}")
+        self.fields[key] = w
+        return w
+
+    def _upload(self, group):
+        from nicegui import ui
+
+        async def handle(e):
+            try:
+                data = await e.file.read()
+                path = uploads.accept_upload(e.file.name, data, self.upload_dir)
+            except ValueError as exc:
+                self.error(f"upload refused: {exc}")
+                return
+            self.images[group] = path
+            self.fields[group].value = "image"
+            ui.notify(f"{uploads.display_name(e.file.name)}: accepted as the {group}")
+            self.changed()
+
+        up = ui.upload(label=f"{group} PNG", auto_upload=True, max_file_size=uploads.MAX_UPLOAD_BYTES,
+                       on_upload=handle,
+                       on_rejected=lambda: self.error(f"upload refused: over the "
+                                                      f"{uploads.MAX_UPLOAD_BYTES // 2**20} MB limit")).props(
+            f"accept=image/* dense flat bordered data-testid=upload-{group}").classes("w-48")
+        return up
+
+    def _form(self):
+        from nicegui import ui
+
+        with ui.row().classes("items-center gap-2"):
+            self.fields["run_name"] = ui.input("run name", value="studio", on_change=lambda _: self.changed()).props(
+                "dense data-testid=run-name").classes("w-40")
+            ui.label("quality:")
+            for q in runs.QUALITIES:
+                ui.button(q, on_click=lambda _, q=q: self.preset(q)).props(f"dense outline data-testid=preset-{q}")
+        self.quality_label = ui.label("quality: (none)").classes("text-xs text-gray-600")
+        self.quality = ""
+        groups = [
+            ("scene", ["scene"], "disk"), ("target", ["target"], "ring"),
+            ("material", ["material", "material.E", "material.nu"], "fixed_corotated"),
+            ("sim", ["sim", "sim.n_cells", "sim.steps", "sim.cfl"], "small"),
+            ("control", ["control", "control.stride"], "add"), ("loss", ["loss", "loss.penalty"], "grid_mass"),
+            ("optim", ["optim", "optim.max_iterations", "optim.tol", "optim.step_size", "optim.lr"], "algorithm1"),
+            ("logging", ["logging", "seed"], "default"),
+        ]
+        for group, keys, default in groups:
+            with ui.row().classes("items-center gap-1 no-wrap"):
+                for key in keys:
+                    if key in runs.GROUP_CHOICES:
+                        self._select(key, runs.GROUP_CHOICES[key], default)
+                    else:
+                        self._number(key)
+                if group in ("scene", "target"):
+                    self._upload(group)
+        ui.label("equivalent command").classes("text-xs text-gray-600 mt-2")
+        self.command = ui.code("", language="bash").classes("w-full text-xs").props("data-testid=command")
+        self.message = ui.label("").classes("text-red-700 text-sm").props("data-testid=message")
+        with ui.row().classes("gap-2"):
+            self.start_btn = ui.button("Start", on_click=lambda: self.start(resume=False)).props("data-testid=start")
+            self.stop_btn = ui.button("Stop", on_click=self.stop, color="negative").props("data-testid=stop")
+            self.resume_btn = ui.button("Resume", on_click=lambda: self.start(resume=True)).props(
+                "data-testid=resume")
+            self.overwrite = ui.checkbox("overwrite", value=True).props("data-testid=overwrite")
+        self.status = ui.label("idle").classes("text-sm").props("data-testid=status")
+        self.log = ui.code("", language="text").classes("w-full text-xs max-h-40 overflow-auto")
+        with ui.row().classes("items-center gap-2 mt-2"):
+            self.runs_select = ui.select(runs.list_runs(self.outputs), label="earlier runs").classes("w-56").props(
+                "data-testid=runs")
+            ui.button("refresh", on_click=self.refresh_runs).props("dense flat")
+            ui.button("open", on_click=self.open_run).props("dense outline data-testid=open-run")
+
+    def form(self, resume=False) -> dict:
+        f = {k: w.value for k, w in self.fields.items()}
+        f["quality"] = self.quality
+        f["resume"] = bool(resume)
+        f["overwrite"] = bool(self.overwrite.value) and not resume
+        return f
+
+    def overrides(self, resume=False) -> list:
+        return runs.build_overrides(self.form(resume), self.outputs, self.images)
+
+    def preset(self, quality: str):
+        """A quality preset as a starting point: its values replace the form's explicit numbers."""
+        self.quality = quality
+        self.quality_label.text = f"quality: {quality}"
+        for k in runs.VALUE_FIELDS:
+            self.fields[k].value = ""
+        self.changed()
+
+    def error(self, text: str):
+        from nicegui import ui
+
+        self.message.text = text
+        if text:
+            ui.notify(text, type="negative")
+
+    def changed(self):
+        self.refresh_preview()
+
+    def refresh_preview(self):
+        from omegaconf import OmegaConf
+
+        try:
+            ov = self.overrides()
+            self.command.content = runs.command_line(ov)
+            cfg = runs.compose(ov)
+        except runs.FormError as exc:
+            self.message.text = str(exc)
+            return
+        self.message.text = ""
+        for k in runs.VALUE_FIELDS:
+            self.fields[k].props(f'placeholder="{OmegaConf.select(cfg, k)}"')
+        try:
+            self.preview.set_source(views.data_url(views.preview(cfg, self.mode.value)))
+        except (ValueError, FileNotFoundError) as exc:
+            self.message.text = f"preview: {exc}"
+
+    # ------------------------------------------------------------------------ process
+
+    def start(self, resume: bool):
+        if self.process is not None and self.process.running:
+            self.error("a run is already going; stop it first")
+            return
+        try:
+            ov = self.overrides(resume)
+            runs.compose(ov)
+        except runs.FormError as exc:
+            self.error(str(exc))
+            return
+        self.error("")
+        self.command.content = runs.command_line(ov)
+        self.process = runs.start(ov)
+        self.viewing = self.process.directory
+        self.replay, self.replay_key = None, None
+        self.status.text = f"running: {self.process.directory}"
+
+    def stop(self):
+        if self.process is not None and self.process.running:
+            self.process.stop()
+            self.status.text = f"stopped at iteration {runs.read_progress(self.process.directory)['iteration']}; " \
+                               f"Resume continues from the last checkpoint"
+
+    async def poll(self):
+        d = self.viewing
+        if d is None:
+            return
+        prog = runs.read_progress(d)
+        self.chart.options["series"][0]["data"] = [[i + 1, v] for i, v in enumerate(prog["losses"])]
+        self.chart.update()
+        p = self.process
+        if p is not None and p.directory == d:
+            self.log.content = p.log_tail(1500)
+            if p.running:
+                self.status.text = f"running: iteration {prog['iteration']}" + (
+                    f", loss {prog['losses'][-1]:.4g}" if prog["losses"] else "")
+            elif not p.stopped_by_user:
+                rc = p.returncode
+                self.status.text = (f"finished: loss {prog['metrics']['loss']:.4g} after {prog['iteration']} "
+                                    f"iterations" if rc == 0 and prog["done"] else f"failed (exit {rc}); see the log")
+        elif prog["done"]:
+            self.status.text = f"finished: loss {prog['metrics']['loss']:.4g} after {prog['iteration']} iterations"
+        key = self._replay_key(d)
+        if key != self.replay_key and (p is None or not p.running or p.directory != d):
+            await self.load_frames()
+
+    def _replay_key(self, d):
+        stamps = []
+        for name in ("controls.pt", "checkpoint_stage1.pt"):
+            path = os.path.join(d, name)
+            stamps.append(os.path.getmtime(path) if os.path.exists(path) else 0)
+        return d, tuple(stamps)
+
+    async def load_frames(self):
+        from nicegui import run
+
+        d = self.viewing
+        if d is None:
+            return
+        key = self._replay_key(d)
+        try:
+            rp = await run.io_bound(views.replay, d)
+        except Exception as exc:  # a run directory from elsewhere may be anything: report, keep serving
+            self.error(f"cannot replay {os.path.basename(d)}: {type(exc).__name__}: {exc}")
+            self.replay_key = key
+            return
+        self.replay, self.replay_key = rp, key
+        self.slider.props(f"max={len(rp) - 1}")
+        self.slider.value = len(rp) - 1
+        self.show_frame()
+
+    def show_frame(self):
+        if self.replay is None:
+            return
+        i = int(self.slider.value or 0)
+        rgb = self.replay.frame(i, self.mode.value, self.overlay.value)
+        self.frame.set_source(views.data_url(rgb))
+        self.frame_label.text = f"step {self.replay.steps[min(i, len(self.replay) - 1)]} of " \
+                                f"{self.replay.steps[-1]} ({self.replay.source})"
+        self._current_rgb = rgb
+
+    def refresh_runs(self):
+        self.runs_select.options = runs.list_runs(self.outputs)
+        self.runs_select.update()
+
+    async def open_run(self):
+        name = self.runs_select.value
+        d = runs.safe_path(self.outputs, str(name or ""), "config_resolved.yaml")
+        if d is None:
+            self.error("pick an earlier run first")
+            return
+        self.viewing = os.path.dirname(d)
+        self.replay_key = None
+        await self.poll()
+
+    def download(self, what: str):
+        from nicegui import ui
+
+        if self.viewing is None:
+            self.error("no run to download from yet")
+            return
+        if what == "png":
+            if self.replay is None:
+                self.error("no frame to download yet")
+                return
+            ui.download.content(views.png_bytes(self._current_rgb), f"{os.path.basename(self.viewing)}_frame.png")
+            return
+        name = {"gif": "animation.gif", "npz": "final.npz"}[what]
+        rel = os.path.relpath(os.path.join(self.viewing, name), self.outputs)
+        if runs.safe_path(self.outputs, *rel.split(os.sep)) is None:
+            self.error(f"{name} is not there yet (the run writes it when it finishes)")
+            return
+        ui.download.from_url(f"/studio/files/{rel.replace(os.sep, '/')}", name)
+
+    # ------------------------------------------------------------------------ viewer
+
+    def _viewer(self):
+        from nicegui import ui
+
+        with ui.row().classes("items-center gap-4"):
+            self.mode = ui.toggle(list(views.MODES), value="mass",
+                                  on_change=lambda _: (self.show_frame(), self.refresh_preview())).props(
+                "data-testid=mode")
+            self.overlay = ui.checkbox("target overlay", value=True, on_change=lambda _: self.show_frame())
+        with ui.row().classes("gap-4 no-wrap"):
+            with ui.column().classes("items-center gap-0"):
+                ui.label("set-up: initial body, target outline").classes("text-xs")
+                self.preview = ui.image().classes("w-[320px] h-[320px]").props("data-testid=preview no-transition")
+            with ui.column().classes("items-center gap-0"):
+                self.frame_label = ui.label("frames of the run appear here").classes("text-xs")
+                self.frame = ui.image().classes("w-[320px] h-[320px]").props("data-testid=frame no-transition")
+                self.slider = ui.slider(min=0, max=1, value=0, on_change=lambda _: self.show_frame()).classes(
+                    "w-[320px]").props("data-testid=scrub")
+        with ui.row().classes("gap-2"):
+            ui.button("GIF", on_click=lambda: self.download("gif")).props("dense outline icon=download")
+            ui.button("PNG", on_click=lambda: self.download("png")).props("dense outline icon=download")
+            ui.button("npz", on_click=lambda: self.download("npz")).props("dense outline icon=download")
+        self.chart = ui.echart({
+            "animation": False, "grid": {"left": 60, "right": 20, "top": 30, "bottom": 30},
+            "title": {"text": "loss per iteration", "textStyle": {"fontSize": 12}},
+            "xAxis": {"type": "value", "name": "iteration", "minInterval": 1},
+            "yAxis": {"type": "log", "name": "loss"},
+            "series": [{"type": "line", "data": [], "showSymbol": True}],
+        }).classes("w-[660px] h-56").props("data-testid=loss-chart")
+
+
+# ---------------------------------------------------------------------------------------------------- Playground
+
+
+class PlaygroundPanel:
+    """One client's playground: a Playground simulation, a canvas the browser draws on, sliders and buttons."""
+
+    def __init__(self):
+        from nicegui import ui
+
+        self.pg = pgmod.Playground()
+        self.paused = False
+        self.visible = False
+        self.alive = True
+        self.energy = False
+        self.task = None
+        p = self.pg.params
+        with ui.row().classes("no-wrap items-start gap-4"):
+            self.canvas = ui.element("canvas").props(f"width={CANVAS_PX} height={CANVAS_PX}").style(
+                f"width:{CANVAS_PX}px;height:{CANVAS_PX}px;border:1px solid #888;touch-action:none;cursor:crosshair")
+            self.canvas.props("data-testid=playground")
+            for ev in ("pointerdown", "pointermove"):
+                self.canvas.on(ev, self.pointer, ["offsetX", "offsetY", "buttons"],
+                               throttle=0.02 if ev == "pointermove" else 0.0)
+            for ev in ("pointerup", "pointerleave", "pointercancel"):
+                self.canvas.on(ev, self.release, [])
+            with ui.column().classes("w-80 gap-1"):
+                ui.label("press and hold on the box: a gravity well pulls the bodies to the pointer").classes("text-xs")
+                self._slider("well", "well strength (units/s²)", 0, 300, 5, p.well)
+                self._slider("E", "Young's modulus E", 50, 5000, 50, p.E)
+                self._slider("nu", "Poisson ratio ν", 0.0, 0.45, 0.01, p.nu)
+                self._slider("gravity", "gravity (units/s², down)", -50, 100, 1, p.gravity)
+                self._slider("dt", "dt (s)", 5e-5, 1.5e-3, 5e-5, p.dt)
+                self._slider("substeps", "substeps per frame", 1, 30, 1, p.substeps)
+                self.dt_label = ui.label("").classes("text-xs").props("data-testid=dt-guard")
+                for b, (kind, _) in enumerate(pgmod.BODIES):
+                    ui.select(list(pgmod.MATERIALS), value=kind, label=f"body {b + 1}",
+                              on_change=lambda e, b=b: self.material(b, e.value)).classes("w-40").props("dense")
+                with ui.row().classes("gap-2"):
+                    self.pause_btn = ui.button("pause", on_click=self.toggle_pause).props("dense data-testid=pause")
+                    ui.button("step", on_click=self.step).props("dense outline data-testid=step")
+                    ui.button("reset", on_click=self.reset).props("dense outline data-testid=reset")
+                ui.checkbox("elastic-energy density", on_change=lambda e: setattr(self, "energy", e.value))
+                self.stats = ui.label("").classes("text-xs").props("data-testid=pg-stats")
+                ui.html('<div class="text-xs">browser: <span id="mpm-fps">–</span> frames/s</div>')
+        ui.timer(0.5, self.update_stats)
+
+    def _slider(self, key, label, lo, hi, step, value):
+        from nicegui import ui
+
+        ui.label(label).classes("text-xs")
+        ui.slider(min=lo, max=hi, step=step, value=value, on_change=lambda e: self.param(key, e.value)).props(
+            f"label-always dense data-testid=slider-{key}").classes("mt-6")
+
+    def param(self, key, value):
+        from nicegui import ui
+
+        try:
+            self.pg.set_params(**{key: value})
+        except ValueError as exc:
+            ui.notify(str(exc), type="negative")
+
+    def material(self, body, kind):
+        self.pg.set_material(body, kind)
+
+    def pointer(self, e):
+        a = e.args
+        if not a.get("buttons"):
+            self.pg.well = None
+            return
+        self.pg.well = (float(a["offsetX"]) / CANVAS_PX, 1.0 - float(a["offsetY"]) / CANVAS_PX)
+
+    def release(self, _=None):
+        self.pg.well = None
+
+    def toggle_pause(self):
+        self.paused = not self.paused
+        self.pause_btn.text = "run" if self.paused else "pause"
+
+    def step(self):
+        self.pg.advance()
+        self.draw()
+
+    def reset(self):
+        self.pg.reset()
+        self.draw()
+
+    def set_visible(self, v: bool):
+        self.visible = v
+
+    def update_stats(self):
+        p = self.pg.params
+        stable = self.pg.stable_dt()
+        ok = p.dt <= stable
+        self.dt_label.text = (f"stable dt (Simulator.stable_dt, CFL 0.5): {stable:.2e} s — dt {p.dt:.2e} is "
+                              f"{'within' if ok else 'ABOVE'} it")
+        self.dt_label.classes(replace="text-xs " + ("text-green-800" if ok else "text-red-700 font-bold"))
+        cx, cy = self.pg.center_of_mass()
+        self.stats.text = (f"{self.pg.n} particles, {p.substeps} substeps/frame, {self.pg.step_time_s * 1e3:.1f} ms "
+                           f"per frame on the server, step {self.pg.steps}, centre of mass ({cx:.3f}, {cy:.3f})")
+
+    def draw(self):
+        from nicegui import ui
+
+        f = self.pg.frame(self.energy)
+        ui.run_javascript(f"mpmStudio.draw('{self.canvas.html_id}','{base64.b64encode(f['xy']).decode()}',"
+                          f"'{base64.b64encode(f['color']).decode()}')")
+
+    def start(self):
+        from nicegui import background_tasks
+
+        self.task = background_tasks.create(self.loop(), name="playground")
+
+    def close(self):
+        self.alive = False
+
+    async def loop(self):
+        period = 1.0 / TARGET_FPS
+        while self.alive:
+            t0 = time.perf_counter()
+            if self.visible and not self.paused:
+                await asyncio.to_thread(self.pg.advance)
+                if not self.alive:
+                    break
+                try:
+                    with self.canvas:
+                        self.draw()
+                except Exception:  # the client went away between frames
+                    break
+            elapsed = time.perf_counter() - t0
+            await asyncio.sleep(max(0.002, period - elapsed) if self.visible else 0.1)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="mpmtorch-studio", description=__doc__.splitlines()[0])
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--outputs", default="outputs", help="folder of run directories (default ./outputs)")
+    parser.add_argument("--uploads", default=None, help="folder for uploaded PNGs (default <outputs>/.studio_uploads)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the server (the playground)")
+    args = parser.parse_args(argv)
+    import torch
+    from nicegui import ui
+
+    torch.set_num_threads(max(1, args.threads))
+    build_app(args.outputs, args.uploads)
+    print(f"mpmtorch-studio: http://{args.host}:{args.port}  (outputs in {os.path.abspath(args.outputs)})",
+          flush=True)
+    ui.run(host=args.host, port=args.port, title="mpmtorch studio", reload=False, show=False, show_welcome_message=False)
+
+
+if __name__ in {"__main__", "__mp_main__"}:
+    main()
