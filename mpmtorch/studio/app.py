@@ -104,7 +104,9 @@ class MorphPanel:
                 self._form()
             with ui.column().classes("grow gap-1"):
                 self._viewer()
+        self.preview_dirty = False
         self.timer = ui.timer(POLL_S, self.poll)
+        ui.timer(POLL_S, self._refresh_if_dirty)
 
     # ------------------------------------------------------------------------ form
 
@@ -217,7 +219,18 @@ class MorphPanel:
             ui.notify(text, type="negative")
 
     def changed(self):
-        self.refresh_preview()
+        """The command follows every keystroke; the preview (compose + render) follows at most every POLL_S."""
+        try:
+            self.command.content = runs.command_line(self.overrides())
+            self.message.text = ""
+        except runs.FormError as exc:
+            self.message.text = str(exc)
+        self.preview_dirty = True
+
+    def _refresh_if_dirty(self):
+        if self.preview_dirty:
+            self.preview_dirty = False
+            self.refresh_preview()
 
     def refresh_preview(self):
         from omegaconf import OmegaConf
