@@ -7,6 +7,8 @@ PY=${PYTHON:-python3}
 "$PY" -m pip install --quiet --disable-pip-version-check "torch==2.13.0"
 "$PY" -m pip install --quiet --disable-pip-version-check numpy "hydra-core>=1.3" hydra-joblib-launcher tensorboard \
     pillow tqdm "moviepy<2" matplotlib pytest setuptools wheel ninja
+# The studio (mpmtorch[studio]): NiceGUI, and Playwright to drive the system Chromium in its browser tests.
+"$PY" -m pip install --quiet --disable-pip-version-check "nicegui==3.18.0" playwright
 "$PY" -m pip install --quiet --disable-pip-version-check --no-build-isolation --no-deps -e .
 # pyenv serves console scripts through shims, made by a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash || true; fi

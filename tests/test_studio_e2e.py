@@ -140,9 +140,10 @@ def test_optimization_from_the_page_writes_the_cli_run_directory(browser, server
     page, errors = _open(browser, server, pages)
     _input(page, "run-name").fill("e2e")
     page.get_by_test_id("preset-draft").click()
-    for key, value in (("sim.n_cells", "16"), ("sim.steps", "20"), ("control.stride", "10")):
+    for key, value in (("sim.n_cells", "16"), ("sim.steps", "20"), ("control.stride", "10"),
+                       ("optim.max_iterations", "2")):
         _input(page, f"num-{key}").fill(value)
-    page.wait_for_function("() => document.querySelector('[data-testid=command]').innerText.includes('stride=10')",
+    page.wait_for_function("() => document.querySelector('[data-testid=command]').innerText.includes('max_iterations=2')",
                            timeout=10000)
     page.get_by_test_id("sel-logging").click()
     page.get_by_role("option", name="quiet").click()
@@ -160,7 +161,7 @@ def test_optimization_from_the_page_writes_the_cli_run_directory(browser, server
                                       "material": "fixed_corotated", "sim": "small", "control": "add",
                                       "loss": "grid_mass", "optim": "algorithm1", "logging": "quiet",
                                       "sim.n_cells": "16", "sim.steps": "20", "control.stride": "10",
-                                      "overwrite": True}, server["outputs"])
+                                      "optim.max_iterations": "2", "overwrite": True}, server["outputs"])
     assert command.strip() == runs.command_line(overrides)
     assert OmegaConf.load(os.path.join(run_dir, "config_resolved.yaml")) == runs.compose(overrides)
     page.wait_for_function("() => document.querySelector('[data-testid=frame] img')?.naturalWidth > 0",
@@ -204,17 +205,19 @@ def test_bad_uploads_are_refused_on_the_page_and_the_server_keeps_running(browse
     chooser = page.get_by_test_id("upload-target").locator("input[type=file]")
     tiny = io.BytesIO()
     Image.new("L", (1, 1), 0).save(tiny, format="PNG")
-    cases = [("notes.png", b"not a picture", "not an image"), ("empty.png", b"", ""),
-             ("dot.png", tiny.getvalue(), "too small"),
-             ("huge.png", b"\x89PNG" + b"\0" * (50 * 2**20), "limit")]
+    huge = tmp_path / "huge.png"
+    huge.write_bytes(b"\x89PNG" + b"\0" * (50 * 2**20))
+    cases = [("notes.png", b"not a picture", "not an image"), ("empty.png", b"", "empty"),
+             ("dot.png", tiny.getvalue(), "too small"), (str(huge), None, "limit")]
     for name, data, why in cases:
-        page.evaluate("() => { document.querySelector('[data-testid=message]').innerText = ''; }")
-        chooser.set_input_files(files=[{"name": name, "mimeType": "image/png", "buffer": data}])
-        page.wait_for_function("() => document.querySelector('[data-testid=message]').innerText.includes('refused')",
+        chooser.set_input_files(name if data is None else
+                                [{"name": name, "mimeType": "image/png", "buffer": data}])
+        # The message names the file (the size limit is checked in the browser, before any byte is sent).
+        key = "MB limit" if data is None else name
+        page.wait_for_function(f"() => document.querySelector('[data-testid=message]').innerText.includes({key!r})",
                                timeout=15000)
-        assert why in page.get_by_test_id("message").inner_text()
-        page.get_by_test_id("upload-target").locator("button").filter(has_text="clear_all").click() \
-            if page.get_by_test_id("upload-target").locator("button").filter(has_text="clear_all").count() else None
+        text = page.get_by_test_id("message").inner_text()
+        assert "refused" in text and why in text, text
     good = io.BytesIO()
     yy, xx = np.mgrid[0:64, 0:64]
     Image.fromarray(np.where((xx - 32) ** 2 + (yy - 32) ** 2 < 400, 0, 255).astype(np.uint8)).save(good, "PNG")

@@ -31,7 +31,7 @@ BODIES = (
     ("snow", lambda: shp.rectangle((0.56, 0.70), (0.28, 0.28))),
     ("fluid", lambda: shp.rectangle((0.80, 0.30), (0.30, 0.46))),
 )
-DEFAULTS = {"E": 400.0, "nu": 0.2, "gravity": 20.0, "dt": 2.5e-4, "well": 150.0, "substeps": 10}
+DEFAULTS = {"E": 400.0, "nu": 0.2, "gravity": 20.0, "dt": 2.5e-4, "well": 150.0, "substeps": 8}
 WELL_CORE = 0.05  # r0 (world units)
 WALL_BAND = 3
 

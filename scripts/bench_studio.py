@@ -1,0 +1,95 @@
+"""Frame rate of the studio's playground as the browser sees it.
+
+    python3 scripts/bench_studio.py                 # starts a studio on a free port, measures 10 s, stops it
+    python3 scripts/bench_studio.py --url http://127.0.0.1:8080 --seconds 20
+
+Opens the Playground tab in headless Chromium (Debian's /usr/bin/chromium through Playwright), lets it warm up,
+then counts the frames the page draws (``mpmStudio.frames``, incremented once per canvas redraw) over the window,
+first with the bodies falling freely, then with the pointer held down (gravity well on). Prints frames/s, the
+particle count, the substeps per frame and the server's own time per frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_server(outputs: str):
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "mpmtorch.studio", "--port", str(port), "--outputs", outputs],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(200):
+        try:
+            urllib.request.urlopen(url + "/", timeout=2)
+            return proc, url
+        except OSError:
+            time.sleep(0.3)
+    proc.kill()
+    raise SystemExit("bench_studio: the studio did not start")
+
+
+def measure(page, seconds: float) -> float:
+    f0, t0 = page.evaluate("mpmStudio.frames"), time.perf_counter()
+    page.wait_for_timeout(int(seconds * 1000))
+    return (page.evaluate("mpmStudio.frames") - f0) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--url", default=None, help="a running studio (default: start one)")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--warmup", type=float, default=3.0)
+    ap.add_argument("--chromium", default="/usr/bin/chromium")
+    args = ap.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    import tempfile
+
+    proc = None
+    url = args.url
+    if url is None:
+        proc, url = _start_server(tempfile.mkdtemp(prefix="bench_studio_"))
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--disable-gpu"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(url + "/")
+            page.get_by_role("tab", name="Playground").click()
+            page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 0", timeout=30000)
+            page.wait_for_timeout(int(args.warmup * 1000))
+            free = measure(page, args.seconds)
+            box = page.get_by_test_id("playground").bounding_box()
+            page.mouse.move(box["x"] + 0.3 * box["width"], box["y"] + 0.3 * box["height"])
+            page.mouse.down()
+            well = measure(page, args.seconds)
+            page.mouse.up()
+            stats = page.get_by_test_id("pg-stats").inner_text()
+            browser.close()
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
+    print(f"playground, {stats}")
+    print(f"browser frame rate: {free:.1f} frames/s falling freely, {well:.1f} frames/s with the gravity well held "
+          f"({args.seconds:g} s each after {args.warmup:g} s warm-up; {os.cpu_count()} CPUs)")
+
+
+if __name__ == "__main__":
+    main()
