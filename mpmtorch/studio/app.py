@@ -64,7 +64,8 @@ def build_app(outputs: str, upload_dir: Optional[str] = None):
 
     @ui.page("/")
     async def index(client):
-        ui.add_head_html(f"<script>{script}</script>")
+        ui.add_head_html(f"<script>{script}</script><style>[data-testid=command] pre, .studio-log pre "
+                         f"{{ white-space: pre-wrap; word-break: break-all; }}</style>")
         ui.page_title("mpmtorch studio")
         with ui.header().classes("items-center py-1"):
             ui.label("mpmtorch studio").classes("text-lg font-bold")
@@ -122,7 +123,7 @@ class MorphPanel:
         from nicegui import ui
 
         w = ui.input(key.split(".", 1)[-1], on_change=lambda _: self.changed()).classes("w-28").props(
-            f"dense data-testid=num-{key}")
+            f"dense stack-label data-testid=num-{key}")
         self.fields[key] = w
         return w
 
@@ -186,7 +187,7 @@ class MorphPanel:
                 "data-testid=resume")
             self.overwrite = ui.checkbox("overwrite", value=True).props("data-testid=overwrite")
         self.status = ui.label("idle").classes("text-sm").props("data-testid=status")
-        self.log = ui.code("", language="text").classes("w-full text-xs max-h-40 overflow-auto")
+        self.log = ui.code("", language="text").classes("w-full text-xs max-h-40 overflow-auto studio-log")
         with ui.row().classes("items-center gap-2 mt-2"):
             self.runs_select = ui.select(runs.list_runs(self.outputs), label="earlier runs").classes("w-56").props(
                 "data-testid=runs")
