@@ -2,6 +2,7 @@
 
     python3 scripts/bench_studio.py                 # starts a studio on a free port, measures 10 s, stops it
     python3 scripts/bench_studio.py --url http://127.0.0.1:8080 --seconds 20
+    python3 scripts/bench_studio.py --screenshots docs/studio   # also: a draft disk -> star morph, both tabs shot
 
 Opens the Playground tab in headless Chromium (Debian's /usr/bin/chromium through Playwright), lets it warm up,
 then counts the frames the page draws (``mpmStudio.frames``, incremented once per canvas redraw) over the window,
@@ -51,12 +52,33 @@ def measure(page, seconds: float) -> float:
     return (page.evaluate("mpmStudio.frames") - f0) / (time.perf_counter() - t0)
 
 
+def morph_screenshots(page, folder: str) -> None:
+    """A draft disk -> star morph started from the page; the finished run in mass and in F-ellipse rendering."""
+    os.makedirs(folder, exist_ok=True)
+    page.get_by_test_id("preview").wait_for(timeout=30000)
+    page.locator('input[data-testid="run-name"]').fill("disk_to_star")
+    page.get_by_test_id("sel-target").click()
+    page.get_by_role("option", name="star", exact=True).click()
+    page.get_by_test_id("preset-draft").click()
+    page.wait_for_timeout(1500)
+    page.get_by_test_id("start").click()
+    page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('finished')",
+                           timeout=300000)
+    page.wait_for_timeout(2500)
+    page.get_by_test_id("scrub").scroll_into_view_if_needed()
+    page.screenshot(path=os.path.join(folder, "morph.png"))
+    page.get_by_test_id("mode").get_by_text("ellipses").click()
+    page.wait_for_timeout(1500)
+    page.get_by_test_id("frame").screenshot(path=os.path.join(folder, "morph_ellipses.png"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--url", default=None, help="a running studio (default: start one)")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--chromium", default="/usr/bin/chromium")
+    ap.add_argument("--screenshots", default=None, help="folder for screenshots of both tabs (README's docs/studio)")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
@@ -71,6 +93,8 @@ def main() -> None:
             browser = p.chromium.launch(executable_path=args.chromium, args=["--no-sandbox", "--disable-gpu"])
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             page.goto(url + "/")
+            if args.screenshots:
+                morph_screenshots(page, args.screenshots)
             page.get_by_role("tab", name="Playground").click()
             page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 0", timeout=30000)
             page.wait_for_timeout(int(args.warmup * 1000))
@@ -79,6 +103,8 @@ def main() -> None:
             page.mouse.move(box["x"] + 0.3 * box["width"], box["y"] + 0.3 * box["height"])
             page.mouse.down()
             well = measure(page, args.seconds)
+            if args.screenshots:
+                page.screenshot(path=os.path.join(args.screenshots, "playground.png"))
             page.mouse.up()
             stats = page.get_by_test_id("pg-stats").inner_text()
             browser.close()

@@ -28,7 +28,8 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwr
 pytest.importorskip("nicegui", reason="pip install 'nicegui==3.18.0' (the studio extra)")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DOCS = os.path.join(ROOT, "docs", "studio")
+# Screenshots of the tabs go here when set (the README's come from scripts/bench_studio.py --screenshots).
+SHOTS = os.environ.get("MPMTORCH_STUDIO_SHOTS")
 
 
 def _free_port() -> int:
@@ -114,8 +115,9 @@ def _only_mass_colors(colors: set) -> bool:
 
 
 def _shot(page, name):
-    os.makedirs(DOCS, exist_ok=True)
-    page.screenshot(path=os.path.join(DOCS, name))
+    if SHOTS:
+        os.makedirs(SHOTS, exist_ok=True)
+        page.screenshot(path=os.path.join(SHOTS, name))
 
 
 def test_morph_tab_loads_and_previews_in_mass_colors(browser, server, pages):

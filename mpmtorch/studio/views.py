@@ -104,7 +104,7 @@ def picture(scene: Scene, x: torch.Tensor, F: Optional[torch.Tensor], mode: str 
             rgb[outline(scene.target_mask(px, px))] = OUTLINE_COLOR
         return rgb
     img = render.render_points(x.detach(), F.detach() if (mode == "ellipses" and F is not None) else None,
-                               extent=scene.extent, width=px, radius=0.25 * g.dx if mode == "points" else 0.35 * g.dx,
+                               extent=scene.extent, width=px, radius=0.12 * g.dx if mode == "points" else 0.2 * g.dx,
                                target_mask=scene.target_mask(px, px) if overlay else None)
     return np.asarray(img.convert("RGB"))
 
