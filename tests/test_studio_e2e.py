@@ -165,6 +165,8 @@ def test_optimization_from_the_page_writes_the_cli_run_directory(browser, server
                                       "sim.n_cells": "16", "sim.steps": "20", "control.stride": "10",
                                       "optim.max_iterations": "2", "overwrite": True}, server["outputs"])
     assert command.strip() == runs.command_line(overrides)
+    with urllib.request.urlopen(server["url"] + "/studio/files/e2e/animation.gif", timeout=10) as r:
+        assert r.read(6) in (b"GIF89a", b"GIF87a")
     assert OmegaConf.load(os.path.join(run_dir, "config_resolved.yaml")) == runs.compose(overrides)
     page.wait_for_function("() => document.querySelector('[data-testid=frame] img')?.naturalWidth > 0",
                            timeout=20000)
