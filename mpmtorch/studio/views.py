@@ -104,9 +104,13 @@ def picture(scene: Scene, x: torch.Tensor, F: Optional[torch.Tensor], mode: str 
             rgb[outline(scene.target_mask(px, px))] = OUTLINE_COLOR
         return rgb
     img = render.render_points(x.detach(), F.detach() if (mode == "ellipses" and F is not None) else None,
-                               extent=scene.extent, width=px, radius=0.12 * g.dx if mode == "points" else 0.2 * g.dx,
-                               target_mask=scene.target_mask(px, px) if overlay else None)
-    return np.asarray(img.convert("RGB"))
+                               extent=scene.extent, width=px, radius=0.12 * g.dx if mode == "points" else 0.2 * g.dx)
+    rgb = np.asarray(img.convert("RGB"))
+    if overlay:
+        # The outline, not render_points' filled overlay: a fill tints every ellipse and hides their shapes.
+        rgb = rgb.copy()
+        rgb[outline(scene.target_mask(rgb.shape[1], rgb.shape[0]))] = render.TARGET_COLOR
+    return rgb
 
 
 def preview(cfg, mode: str = "mass") -> np.ndarray:
