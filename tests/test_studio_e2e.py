@@ -267,3 +267,35 @@ def test_two_tabs_do_not_interfere(browser, server, pages):
     b.wait_for_timeout(1000)
     assert a.evaluate("mpmStudio.frames") - fa <= 1 and b.evaluate("mpmStudio.frames") - fb > 3
     assert errors_a == [] and errors_b == []
+
+
+@pytest.mark.skipif(not os.environ.get("MPMTORCH_STUDIO_SLOW"),
+                    reason="two CLI start-ups (20-50 s on a shared 2-core machine); set MPMTORCH_STUDIO_SLOW=1. "
+                           "tests/test_studio.py::test_stop_leaves_a_resumable_directory covers stop/resume always")
+def test_stop_and_resume_from_the_page(browser, server, pages):
+    import json
+
+    page, errors = _open(browser, server, pages)
+    _input(page, "run-name").fill("e2e_resume")
+    page.get_by_test_id("preset-draft").click()
+    for key, value in (("sim.n_cells", "16"), ("sim.steps", "20"), ("control.stride", "10"),
+                       ("optim.max_iterations", "8"), ("optim.tol", "0")):
+        _input(page, f"num-{key}").fill(value)
+    page.wait_for_function("() => document.querySelector('[data-testid=command]').innerText.includes('tol=0')",
+                           timeout=10000)
+    page.get_by_test_id("start").click()
+    page.wait_for_function("() => /iteration [1-9]/.test(document.querySelector('[data-testid=status]').innerText)",
+                           timeout=60000)
+    page.get_by_test_id("stop").click()
+    page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('stopped')",
+                           timeout=20000)
+    run_dir = os.path.join(server["outputs"], "e2e_resume")
+    assert os.path.isfile(os.path.join(run_dir, "checkpoint_stage1.pt"))
+    assert not os.path.exists(os.path.join(run_dir, "metrics.json"))
+    page.get_by_test_id("resume").click()
+    page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('finished')",
+                           timeout=90000)
+    assert "resume=true" in page.get_by_test_id("command").inner_text()
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        assert json.load(f)["iterations"] == 8
+    assert errors == [], errors
