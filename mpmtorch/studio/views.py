@@ -129,9 +129,16 @@ def latest_controls(directory: str) -> Optional[tuple[str, dict]]:
         if os.path.isfile(path):
             try:
                 data = torch.load(path, map_location="cpu", weights_only=True)
-                return name, {int(k): v for k, v in data["controls"].items()}
-            except Exception:
+            except Exception:  # being replaced at this instant: the other file, or the next poll
                 continue
+            controls = data.get("controls") if isinstance(data, dict) else None
+            # F controls as {step: U}, bare (this version) or inside a control-kind state {"kind": "F", ...}.
+            if isinstance(controls, dict) and controls.get("kind") == "F":
+                controls = controls.get("controls")
+            if not isinstance(controls, dict) or not all(isinstance(v, torch.Tensor) for v in controls.values()):
+                raise ValueError(f"{path}: the studio replays F controls ({{step: U [N, 2, 2]}}); this file holds "
+                                 f"another kind of control")
+            return name, {int(k): v for k, v in controls.items()}
     return None
 
 
