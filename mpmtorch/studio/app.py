@@ -26,6 +26,7 @@ from . import runs, uploads, views
 
 STATIC_JS = os.path.join(os.path.dirname(__file__), "static", "studio.js")
 POLL_S = 0.5
+LIVE_REPLAY_S = 3.0
 # The playground's frame loop aims at this rate and sleeps off any time left in a frame.
 TARGET_FPS = 45
 CANVAS_PX = 512
@@ -99,6 +100,7 @@ class MorphPanel:
         self.viewing: Optional[str] = None  # run directory shown in the viewer
         self.replay: Optional[views.Replay] = None
         self.replay_key = None
+        self.replayed_at = 0.0
         self.fields: dict = {}
         with ui.row().classes("w-full no-wrap items-start gap-4"):
             with ui.column().classes("w-[30rem] gap-1"):
@@ -296,7 +298,11 @@ class MorphPanel:
         elif prog["done"]:
             self.status.text = f"finished: loss {prog['metrics']['loss']:.4g} after {prog['iteration']} iterations"
         key = self._replay_key(d)
-        if key != self.replay_key and (p is None or not p.running or p.directory != d):
+        running_here = p is not None and p.running and p.directory == d
+        # While the run goes, its newest checkpoint is replayed at most every LIVE_REPLAY_S (a replay costs a
+        # forward rollout); once it ends, its controls.pt at once.
+        if key != self.replay_key and (not running_here or time.time() - self.replayed_at > LIVE_REPLAY_S):
+            self.replayed_at = time.time()
             await self.load_frames()
 
     def _replay_key(self, d):
