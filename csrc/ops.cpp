@@ -1,8 +1,31 @@
 // The one schema block of mpmtorch: every op and its backward op. Backends register their implementations next to
-// their kernels (csrc/cpu/*.cpp, csrc/cuda/*.cu). Autograd and fake (meta) kernels are registered in Python
-// (mpmtorch/ops.py). Importing the extension module only loads these registrations; it exports no functions.
+// their kernels (csrc/cpu/*.cpp, csrc/cuda/*.cpp) through the glue written once per op family (csrc/glue/). Autograd and fake (meta) kernels are registered in Python
+// (mpmtorch/ops/functions.py). Importing the extension module only loads these registrations; it exports no functions.
 #include <Python.h>
 #include <torch/library.h>
+
+#include <vector>
+
+#include "op_status.h"
+
+namespace mpmtorch {
+
+Status& thread_status() {
+  static thread_local Status status;
+  return status;
+}
+
+namespace {
+
+// [kind, argument, index] of the last failed op call on this thread (StatusKind / StatusArg numbering of
+// csrc/op_status.h; [0, 0, -1] when the last call succeeded). Read by mpmtorch/ops/errors.py on the error path.
+std::vector<int64_t> last_status() {
+  const Status& s = thread_status();
+  return {static_cast<int64_t>(s.kind), static_cast<int64_t>(s.argument), s.index};
+}
+
+}  // namespace
+}  // namespace mpmtorch
 
 // `import mpmtorch._C` must find a module-init function (PyMODINIT_FUNC keeps it visible under
 // -fvisibility=hidden); the module itself is empty.
@@ -12,6 +35,9 @@ PyMODINIT_FUNC PyInit__C(void) {
 }
 
 TORCH_LIBRARY(mpmtorch, m) {
+  // The status behind the last error an op of this library raised on this thread (no tensors: one kernel for all
+  // backends).
+  m.def("last_status() -> int[]", &mpmtorch::last_status);
   // Grid arguments: origin (world units, one per axis), dx (node spacing), res (nodes per axis), order (2 quadratic,
   // 3 cubic B-spline).
   m.def(

@@ -126,7 +126,7 @@ def _hi_edge(axis):
 CASES = []
 for _op in POSITION_OPS:
     CASES += [
-        (_op, "x-shape", _set("x", lambda kw: torch.zeros(N, 3, dtype=kw["x"].dtype)), ValueError,
+        (_op, "x-shape", _set("x", lambda kw: torch.zeros(N, 4, dtype=kw["x"].dtype)), ValueError,
          r"(x must have shape|only 2D is built \(x must be \[N, 2\]\))"),
         (_op, "x-1d", _set("x", lambda kw: kw["x"][:, 0].contiguous()), ValueError, r"x must have shape"),
         (_op, "x-int", _set("x", lambda kw: kw["x"].to(torch.int64)), TypeError, r"x must be float32 or float64"),

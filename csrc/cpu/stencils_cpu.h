@@ -1,6 +1,5 @@
-// Building the stencils of all particles on the CPU: validates that every stencil lies inside the grid (raising the
-// op's error for the first particle that does not) and records each particle's first stencil row for the
-// strip schedule.
+// Building the stencils of all particles on the CPU: checks that every stencil lies inside the grid (reporting the
+// first particle that does not as a Status) and records each particle's first stencil row for the strip schedule.
 #pragma once
 
 #include <ATen/Parallel.h>
@@ -9,12 +8,13 @@
 #include <vector>
 
 #include "../kernel_args.h"
+#include "cpu_backend.h"
 #include "mpmtorch/bspline.h"
 
 namespace mpmtorch {
 
 template <typename T, int D, int Order>
-std::vector<int64_t> stencil_base_rows_or_fail(const char* op, const T* x, int64_t n, const GridSpec<T, D>& g) {
+std::vector<int64_t> stencil_base_rows(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status) {
   std::vector<int64_t> base_row(n);
   std::atomic<int64_t> first_bad{n};
   at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
@@ -32,14 +32,12 @@ std::vector<int64_t> stencil_base_rows_or_fail(const char* op, const T* x, int64
         if (a == 0) base_row[p] = b;
       }
       if (!inside) {
-        int64_t cur = first_bad.load();
-        while (p < cur && !first_bad.compare_exchange_weak(cur, p)) {
-        }
+        record_first(first_bad, p);
         base_row[p] = 0;
       }
     }
   });
-  if (first_bad.load() < n) fail_outside_grid<T, D, Order>(op, first_bad.load(), x, g);
+  status = first_bad.load() < n ? outside_status<T, D>(x, first_bad.load()) : Status{};
   return base_row;
 }
 

@@ -6,8 +6,8 @@
 // is for build time: every .cu that includes ATen spends ~35 s of nvcc on the ATen headers alone.
 //
 // Every launcher runs on `stream`, handles n > 0 (the glue returns early on empty input) and checks the launch
-// with C10_CUDA_KERNEL_LAUNCH_CHECK(). Sizes and indices are int64. Instantiated for float and double, D = 2,
-// Order 2 and 3 (MPMTORCH_CUDA_CONFIGS); a 3D build adds its configurations there.
+// with C10_CUDA_KERNEL_LAUNCH_CHECK(). Sizes and indices are int64. Instantiated for float and double, D = 2
+// and 3, Order 2 and 3 (MPMTORCH_CUDA_CONFIGS).
 #pragma once
 
 #include <cuda_runtime_api.h>
@@ -16,9 +16,11 @@
 
 #include "mpmtorch/bspline.h"
 #include "mpmtorch/grid_update.h"
+#include "../kernel_io.h"
 
 // X(T, D, Order) for every compiled configuration.
-#define MPMTORCH_CUDA_CONFIGS(X) X(float, 2, 2) X(float, 2, 3) X(double, 2, 2) X(double, 2, 3)
+#define MPMTORCH_CUDA_CONFIGS(X) \
+  X(float, 2, 2) X(float, 2, 3) X(double, 2, 2) X(double, 2, 3) X(float, 3, 2) X(float, 3, 3) X(double, 3, 2) X(double, 3, 3)
 
 namespace mpmtorch {
 namespace cuda {
@@ -27,52 +29,11 @@ namespace cuda {
 // when none did (the glue fills it with n before the launches).
 enum FlagSlot : int { kFlagOutside = 0, kFlagNonFinite = 1, kFlagMaterial = 2, kNumFlags = 3 };
 
-// Per-particle inputs of P2G, its VJP and the substep; contiguous device arrays.
-template <typename T, int D>
-struct ParticleInputs {
-  const T* x;    // [N, D] positions (world units)
-  const T* v;    // [N, D] velocities
-  const T* C;    // [N, D, D] APIC affine velocities
-  const T* tau;  // [N, D, D] Kirchhoff stress
-  const T* m;    // [N] masses
-  const T* vol;  // [N] volumes (areas in 2D)
-  int64_t n;     // N
-};
-
 // Visiting order of a scatter: thread slot i handles particle order[i]; keys[i] is that particle's stencil base
 // node (flat), or GridSpec::num_nodes() for a particle outside the grid, so those sort last.
 struct SlotOrder {
   const int64_t* keys;   // [N] sorted ascending
   const int64_t* order;  // [N] a permutation of 0..N-1
-};
-
-// Gradients of P2G w.r.t. its particle inputs (outputs of the VJP); contiguous device arrays.
-template <typename T, int D>
-struct P2GGrads {
-  T* x;    // [N, D]
-  T* v;    // [N, D]
-  T* C;    // [N, D, D]
-  T* tau;  // [N, D, D]
-  T* m;    // [N]
-  T* vol;  // [N]
-};
-
-// New particle state of one substep: x' = x + dt v', v', C' from G2P, F' = (I + dt C') F.
-template <typename T, int D>
-struct SubstepOutputs {
-  T* x;  // [N, D]
-  T* v;  // [N, D]
-  T* C;  // [N, D, D]
-  T* F;  // [N, D, D]
-};
-
-// dL/dx', dL/dv', dL/dC', dL/dF' flowing into the substep backward.
-template <typename T, int D>
-struct SubstepGradsIn {
-  const T* x;  // [N, D]
-  const T* v;  // [N, D]
-  const T* C;  // [N, D, D]
-  const T* F;  // [N, D, D]
 };
 
 // keys[p] = flat stencil base node of particle p, or num_nodes() (and flags[kFlagOutside]) when outside the grid.

@@ -170,14 +170,16 @@ void substep_g2p_backward_launch(const SubstepGradsIn<T, D>& gin, const T* x, co
 MPMTORCH_CUDA_CONFIGS(MPMTORCH_INSTANTIATE_SUBSTEP)
 #undef MPMTORCH_INSTANTIATE_SUBSTEP
 
-template void grid_update_launch<float, 2>(const GridUpdateParams<float, 2>&, int64_t, const float*, const float*,
-                                           float*, cudaStream_t);
-template void grid_update_launch<double, 2>(const GridUpdateParams<double, 2>&, int64_t, const double*,
-                                            const double*, double*, cudaStream_t);
-template void grid_update_backward_launch<float, 2>(const GridUpdateParams<float, 2>&, int64_t, const float*,
-                                                    const float*, const float*, float*, float*, cudaStream_t);
-template void grid_update_backward_launch<double, 2>(const GridUpdateParams<double, 2>&, int64_t, const double*,
-                                                     const double*, const double*, double*, double*, cudaStream_t);
+#define MPMTORCH_INSTANTIATE_GRID_UPDATE(T, D)                                                                   \
+  template void grid_update_launch<T, D>(const GridUpdateParams<T, D>&, int64_t, const T*, const T*, T*,          \
+                                         cudaStream_t);                                                           \
+  template void grid_update_backward_launch<T, D>(const GridUpdateParams<T, D>&, int64_t, const T*, const T*,     \
+                                                  const T*, T*, T*, cudaStream_t);
+MPMTORCH_INSTANTIATE_GRID_UPDATE(float, 2)
+MPMTORCH_INSTANTIATE_GRID_UPDATE(double, 2)
+MPMTORCH_INSTANTIATE_GRID_UPDATE(float, 3)
+MPMTORCH_INSTANTIATE_GRID_UPDATE(double, 3)
+#undef MPMTORCH_INSTANTIATE_GRID_UPDATE
 
 }  // namespace cuda
 }  // namespace mpmtorch

@@ -1,0 +1,26 @@
+// The CPU backend policy of the glue (csrc/glue/): no device guard, kernels run inline on the calling thread with
+// at::parallel_for, and return their Status directly.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <atomic>
+#include <cstdint>
+
+#include "../op_status.h"
+
+namespace mpmtorch {
+
+struct CpuBackend {
+  struct Guard {};
+  static Guard guard(const at::Tensor&) { return {}; }
+};
+
+// Lowers `slot` to p (the first failing particle wins, whatever the thread schedule).
+inline void record_first(std::atomic<int64_t>& slot, int64_t p) {
+  int64_t cur = slot.load();
+  while (p < cur && !slot.compare_exchange_weak(cur, p)) {
+  }
+}
+
+}  // namespace mpmtorch

@@ -1,0 +1,141 @@
+// The fused substep op and its backward op, written once for every backend (see transfer_ops.h for the pattern).
+//
+// Backend policy B provides:
+//   B::guard(x)
+//   B::substep<T, D, O>(x, in, F, g, gp, dt, clamp, out) -> Status
+//   B::substep_backward<T, D, O>(x, in, F, g, gp, dt, clamp, gin, v_new, C_new, out, gF) -> Status
+// with `out` / `gF` zero-initialised for the backward. The forward reports a non-finite output as
+// kNonFiniteOutput with the particle index; which output (v', C' or F') is decided here, once.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <torch/library.h>
+
+#include <tuple>
+
+#include "transfer_ops.h"
+
+namespace mpmtorch {
+
+// The substep's non-tensor arguments, checked once for both ops (the schema's grid, grid-update and clamp groups).
+struct SubstepArgs {
+  c10::ArrayRef<double> origin;
+  double dx;
+  c10::ArrayRef<int64_t> res;
+  int64_t order;
+  double dt;
+  c10::ArrayRef<double> gravity;
+  double drag;
+  double mass_threshold;
+  c10::ArrayRef<int64_t> wall_kind;
+  c10::ArrayRef<int64_t> wall_band;
+  bool clamp;
+
+  void check(const char* op, int64_t D) const {
+    check_grid_args(op, origin, dx, res, order, D);
+    check_grid_update_args(op, D, dt, gravity, drag, mass_threshold, wall_kind, wall_band);
+  }
+  template <typename T, int D>
+  GridUpdateParams<T, D> grid_update() const {
+    return make_grid_update_params<T, D>(dt, gravity, drag, mass_threshold, wall_kind, wall_band, res);
+  }
+};
+
+inline void check_substep_inputs(const char* op, const at::Tensor& x, const at::Tensor& v, const at::Tensor& C,
+                                 const at::Tensor& F, const at::Tensor& tau, const at::Tensor& m,
+                                 const at::Tensor& vol, int64_t D) {
+  check_transfer_inputs(op, x, v, C, tau, m, vol, D);
+  check_particles(op, "F", F, x.size(0), {D, D}, x);
+}
+
+template <typename B>
+struct SubstepOps {
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> substep(
+      const at::Tensor& x, const at::Tensor& v, const at::Tensor& C, const at::Tensor& F, const at::Tensor& stress,
+      const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
+      c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
+      double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band, bool clamp) {
+    const char* op = "mpmtorch.substep";
+    thread_status() = Status{};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const int64_t D = check_positions(op, x);
+    check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
+    a.check(op, D);
+    const auto guard = B::guard(x);
+    auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C), F_new = at::empty_like(F);
+    if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
+    dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
+      using T = typename decltype(types)::scalar_t;
+      constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      const SubstepOutputs<T, kD> out{x_new.data_ptr<T>(), v_new.data_ptr<T>(), C_new.data_ptr<T>(),
+                                      F_new.data_ptr<T>()};
+      Status st = allocate(op, [&] {
+        return B::template substep<T, kD, kO>(x, particle_inputs<T, kD>(x, v, C, stress, mass, vol),
+                                              F.data_ptr<T>(), g, a.template grid_update<T, kD>(),
+                                              static_cast<T>(dt), clamp, out);
+      });
+      if (st.kind == StatusKind::kNonFiniteOutput) {
+        // v' first: x' = x + dt v' and F' = (I + dt C') F inherit a bad v' or C'.
+        const int64_t p = st.index;
+        st.argument = !v_new[p].isfinite().all().item<bool>()   ? StatusArg::kVNew
+                      : !C_new[p].isfinite().all().item<bool>() ? StatusArg::kCNew
+                                                                : StatusArg::kFNew;
+      }
+      raise_if_failed(op, st, x);
+    });
+    return {x_new, v_new, C_new, F_new};
+  }
+
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+  substep_backward(const at::Tensor& grad_x_new, const at::Tensor& grad_v_new, const at::Tensor& grad_C_new,
+                   const at::Tensor& grad_F_new, const at::Tensor& v_new, const at::Tensor& C_new, const at::Tensor& x,
+                   const at::Tensor& v, const at::Tensor& C, const at::Tensor& F, const at::Tensor& stress,
+                   const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
+                   c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
+                   double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band,
+                   bool clamp) {
+    const char* op = "mpmtorch.substep_backward";
+    thread_status() = Status{};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const int64_t D = check_positions(op, x);
+    check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
+    a.check(op, D);
+    const int64_t n = x.size(0);
+    const auto gxn = grad_x_new.contiguous(), gvn = grad_v_new.contiguous(), gCn = grad_C_new.contiguous(),
+               gFn = grad_F_new.contiguous();
+    check_particles(op, "grad_x_new", gxn, n, {D}, x);
+    check_particles(op, "grad_v_new", gvn, n, {D}, x);
+    check_particles(op, "grad_C_new", gCn, n, {D, D}, x);
+    check_particles(op, "grad_F_new", gFn, n, {D, D}, x);
+    check_particles(op, "v_new", v_new, n, {D}, x);
+    check_particles(op, "C_new", C_new, n, {D, D}, x);
+    const auto guard = B::guard(x);
+    auto gx = at::zeros_like(x), gv = at::zeros_like(v), gC = at::zeros_like(C), gF = at::zeros_like(F),
+         gtau = at::zeros_like(stress), gm = at::zeros_like(mass), gvol = at::zeros_like(vol);
+    if (n == 0) return {gx, gv, gC, gF, gtau, gm, gvol};
+    dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
+      using T = typename decltype(types)::scalar_t;
+      constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
+      const P2GGrads<T, kD> out{gx.data_ptr<T>(),   gv.data_ptr<T>(), gC.data_ptr<T>(),
+                                gtau.data_ptr<T>(), gm.data_ptr<T>(), gvol.data_ptr<T>()};
+      const Status st = allocate(op, [&] {
+        return B::template substep_backward<T, kD, kO>(
+            x, particle_inputs<T, kD>(x, v, C, stress, mass, vol), F.data_ptr<T>(), g,
+            a.template grid_update<T, kD>(), static_cast<T>(dt), clamp, gin, v_new.data_ptr<T>(),
+            C_new.data_ptr<T>(), out, gF.data_ptr<T>());
+      });
+      raise_if_failed(op, st, x);
+    });
+    return {gx, gv, gC, gF, gtau, gm, gvol};
+  }
+
+  static void register_impls(torch::Library& m) {
+    m.impl("substep", &substep);
+    m.impl("substep_backward", &substep_backward);
+  }
+};
+
+}  // namespace mpmtorch
