@@ -53,7 +53,8 @@ def _want_cuda() -> bool:
 
 def _extension():
     _compiler_or_exit()
-    cpu_sources = sorted(glob.glob(os.path.join("csrc", "cpu", "*.cpp"))) + [os.path.join("csrc", "ops.cpp")]
+    cpu_sources = sorted(glob.glob(os.path.join("csrc", "cpu", "*.cpp"))) + [os.path.join("csrc", "ops.cpp"),
+                                                                          os.path.join("csrc", "autograd.cpp")]
     include_dirs = [os.path.join(HERE, "csrc", "include")]
     opt = ["-O0", "-g"] if os.environ.get("MPMTORCH_DEBUG") == "1" else ["-O3"]
     cxx_flags = opt + ["-fvisibility=hidden"] + (["-march=native"] if os.environ.get("MPMTORCH_NATIVE", "1") == "1" else [])

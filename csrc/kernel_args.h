@@ -234,9 +234,16 @@ inline const char* status_argument_name(StatusArg a) {
     case StatusKind::kNonFiniteOutput:
       TORCH_CHECK_VALUE(false, op, ": the step produced a non-finite ", arg, " at particle ", st.index,
                         " (status non_finite_output, argument ", arg, ")");
-    case StatusKind::kUndefinedStress:
+    case StatusKind::kUndefinedStress: {
+      double J = 0.0;
+      if (t.dim() == 3 && t.size(1) == 2 && t.size(2) == 2 && st.index >= 0 && st.index < t.size(0)) {
+        const at::Tensor F = t.select(0, st.index).to(at::kCPU, at::kDouble).contiguous();
+        const double* f = F.data_ptr<double>();
+        J = f[0] * f[3] - f[1] * f[2];
+      }
       TORCH_CHECK_VALUE(false, op, ": neo-Hookean stress is undefined for J = det F <= 0, and particle ", st.index,
-                        " has J <= 0, F = (", entry, ") (status undefined_stress, argument ", arg, ")");
+                        " has J = ", J, ", F = (", entry, ") (status undefined_stress, argument ", arg, ")");
+    }
     case StatusKind::kInvalidMaterial:
       TORCH_CHECK_VALUE(false, op, ": particle ", st.index, " has material id ", entry,
                         ", not a built-in material id (status invalid_material, argument ", arg, ")");

@@ -4,8 +4,10 @@ The CPU kernels are the oracle here: they are deterministic and are themselves t
 (mpmtorch.ops.reference). GPU scatters use float atomics, so their results are not bit-reproducible: float64 is compared
 with a tight relative tolerance (1e-10 of the largest magnitude), float32 by relative L2 error.
 
-Runs wherever torch sees a CUDA device and mpmtorch._C was built with its CUDA kernels (MPMTORCH_CUDA=1, see
-scripts/gpu_check.sh); everywhere else every test skips with the reason.
+The CUDA cases run wherever torch sees a CUDA device and mpmtorch._C was built with its CUDA kernels
+(MPMTORCH_CUDA=1, see scripts/gpu_check.sh), and skip with the reason elsewhere; every test also runs with the CPU
+kernels as the device under test, so the call sequences stay current with the op schemas on any machine.
+gradcheck on CUDA passes nondet_tol: the scatters' float64 atomics reorder sums between the repeated evaluations.
 
 Shapes: x [N, 2], v [N, 2], C / F / stress [N, 2, 2], mass / vol [N]; grids [*res] and [*res, 2].
 """
@@ -15,21 +17,35 @@ from __future__ import annotations
 import pytest
 import torch
 
+import mpmtorch  # noqa: F401  (loads mpmtorch._C, which registers the ops)
+from mpmtorch.ops import errors
+
 
 def _skip_reason() -> str | None:
     if not torch.cuda.is_available():
         return "no CUDA device (torch.cuda.is_available() is False)"
-    try:
-        import mpmtorch  # noqa: F401  (loads mpmtorch._C, which registers the ops)
-    except ImportError as exc:
-        return f"the mpmtorch extension is not importable: {exc}"
     if not torch._C._dispatch_has_kernel_for_dispatch_key("mpmtorch::p2g", "CUDA"):
         return "mpmtorch._C was built without its CUDA kernels (rebuild with MPMTORCH_CUDA=1 and nvcc on PATH)"
     return None
 
 
 _REASON = _skip_reason()
-pytestmark = pytest.mark.skipif(_REASON is not None, reason=_REASON or "")
+
+# The device under test. "cpu" runs every call of this file against the CPU kernels (CPU compared with CPU): on a
+# machine without a GPU it still checks that each call matches the op schemas and that the errors expected here
+# are the ones the ops raise, so this file cannot drift from the ops unnoticed.
+DEVICES = [pytest.param("cuda", marks=pytest.mark.skipif(_REASON is not None, reason=_REASON or "")), "cpu"]
+
+
+@pytest.fixture(params=DEVICES)
+def dev(request):
+    return request.param
+
+
+def _sync(dev) -> None:
+    if dev == "cuda":
+        torch.cuda.synchronize()
+
 
 ops = torch.ops.mpmtorch
 
@@ -132,46 +148,46 @@ def _randn_like(t: torch.Tensor, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("order", ORDERS)
-def test_p2g_and_backward(dtype, order):
+def test_p2g_and_backward(dtype, order, dev):
     p = _particles(700, order, dtype)
     args = _grid_args(order) + (DT,)
     cpu = ops.p2g(p["x"], p["v"], p["C"], p["stress"], p["mass"], p["vol"], *args)
-    q = _to(p, "cuda")
+    q = _to(p, dev)
     gpu = ops.p2g(q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *args)
     _close_all(gpu, cpu, ["grid_mass", "grid_momentum"])
 
     ggm, ggp = _randn_like(cpu[0], 1), _randn_like(cpu[1], 2)
     cpu_b = ops.p2g_backward(ggm, ggp, p["x"], p["v"], p["C"], p["stress"], p["mass"], p["vol"], *args)
-    gpu_b = ops.p2g_backward(ggm.cuda(), ggp.cuda(), q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *args)
+    gpu_b = ops.p2g_backward(ggm.to(dev), ggp.to(dev), q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *args)
     _close_all(gpu_b, cpu_b, ["grad_x", "grad_v", "grad_C", "grad_stress", "grad_mass", "grad_vol"])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("order", ORDERS)
-def test_g2p_and_backward(dtype, order):
+def test_g2p_and_backward(dtype, order, dev):
     p = _particles(700, order, dtype)
     grid_v = _randn_like(torch.empty(RES + [2], dtype=dtype), 3)
     cpu = ops.g2p(grid_v, p["x"], ORIGIN, DX, order)
-    gpu = ops.g2p(grid_v.cuda(), p["x"].cuda(), ORIGIN, DX, order)
+    gpu = ops.g2p(grid_v.to(dev), p["x"].to(dev), ORIGIN, DX, order)
     _close_all(gpu, cpu, ["v", "C"])
 
     gv, gC = _randn_like(cpu[0], 4), _randn_like(cpu[1], 5)
     cpu_b = ops.g2p_backward(gv, gC, grid_v, p["x"], ORIGIN, DX, order)
-    gpu_b = ops.g2p_backward(gv.cuda(), gC.cuda(), grid_v.cuda(), p["x"].cuda(), ORIGIN, DX, order)
+    gpu_b = ops.g2p_backward(gv.to(dev), gC.to(dev), grid_v.to(dev), p["x"].to(dev), ORIGIN, DX, order)
     _close_all(gpu_b, cpu_b, ["grad_grid_v", "grad_x"])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("order", ORDERS)
-def test_p2g_mass_and_backward(dtype, order):
+def test_p2g_mass_and_backward(dtype, order, dev):
     p = _particles(700, order, dtype)
     cpu = ops.p2g_mass(p["x"], p["mass"], *_grid_args(order))
-    gpu = ops.p2g_mass(p["x"].cuda(), p["mass"].cuda(), *_grid_args(order))
+    gpu = ops.p2g_mass(p["x"].to(dev), p["mass"].to(dev), *_grid_args(order))
     _close(gpu, cpu, "grid_mass")
 
     ggm = _randn_like(cpu, 6)
     cpu_b = ops.p2g_mass_backward(ggm, p["x"], p["mass"], *_grid_args(order))
-    gpu_b = ops.p2g_mass_backward(ggm.cuda(), p["x"].cuda(), p["mass"].cuda(), *_grid_args(order))
+    gpu_b = ops.p2g_mass_backward(ggm.to(dev), p["x"].to(dev), p["mass"].to(dev), *_grid_args(order))
     _close_all(gpu_b, cpu_b, ["grad_x", "grad_mass"])
 
 
@@ -186,22 +202,22 @@ def _materials(n: int, dtype, seed: int = 0):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_kirchhoff_stress_and_backward(dtype):
+def test_kirchhoff_stress_and_backward(dtype, dev):
     F, mu, lam, material = _materials(300, dtype)
     cpu = ops.kirchhoff_stress(F, mu, lam, material)
-    gpu = ops.kirchhoff_stress(F.cuda(), mu.cuda(), lam.cuda(), material.cuda())
+    gpu = ops.kirchhoff_stress(F.to(dev), mu.to(dev), lam.to(dev), material.to(dev))
     _close(gpu, cpu, "tau")
 
     G = _randn_like(cpu, 7)
     cpu_b = ops.kirchhoff_stress_backward(G, F, mu, lam, material)
-    gpu_b = ops.kirchhoff_stress_backward(G.cuda(), F.cuda(), mu.cuda(), lam.cuda(), material.cuda())
+    gpu_b = ops.kirchhoff_stress_backward(G.to(dev), F.to(dev), mu.to(dev), lam.to(dev), material.to(dev))
     _close_all(gpu_b, cpu_b, ["grad_F", "grad_mu", "grad_lam"])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("clamp", (False, True))
-def test_substep_and_backward(dtype, order, clamp):
+def test_substep_and_backward(dtype, order, clamp, dev):
     p = _particles(700, order, dtype)
     if clamp:  # a few particles at the low y edge, which has no wall, moving out: the clamp is active for them
         lo_m = 0.5 if order == 2 else 1.0
@@ -210,18 +226,19 @@ def test_substep_and_backward(dtype, order, clamp):
     names = ("x", "v", "C", "F", "stress", "mass", "vol")
     args = _substep_args(order, clamp)
     cpu = ops.substep(*(p[k] for k in names), *args)
-    q = _to(p, "cuda")
+    q = _to(p, dev)
     gpu = ops.substep(*(q[k] for k in names), *args)
     _close_all(gpu, cpu, ["x_new", "v_new", "C_new", "F_new"])
 
     grads = [_randn_like(t, 10 + i) for i, t in enumerate(cpu)]
-    cpu_b = ops.substep_backward(*grads, *(p[k] for k in names), *args)
-    gpu_b = ops.substep_backward(*(g.cuda() for g in grads), *(q[k] for k in names), *args)
+    # The backward takes the forward's v' and C' after the cotangents (the schema of csrc/ops.cpp).
+    cpu_b = ops.substep_backward(*grads, cpu[1], cpu[2], *(p[k] for k in names), *args)
+    gpu_b = ops.substep_backward(*(g.to(dev) for g in grads), gpu[1], gpu[2], *(q[k] for k in names), *args)
     _close_all(gpu_b, cpu_b, ["grad_x", "grad_v", "grad_C", "grad_F", "grad_stress", "grad_mass", "grad_vol"])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_all_particles_in_one_cell(dtype):
+def test_all_particles_in_one_cell(dtype, dev):
     """Every lane of every warp shares one key: the longest segments, spanning many warps."""
     n = 1000
     gen = torch.Generator().manual_seed(3)
@@ -231,7 +248,7 @@ def test_all_particles_in_one_cell(dtype):
     p["x"] = x.to(dtype)
     args = _grid_args(2) + (DT,)
     cpu = ops.p2g(p["x"], p["v"], p["C"], p["stress"], p["mass"], p["vol"], *args)
-    q = _to(p, "cuda")
+    q = _to(p, dev)
     gpu = ops.p2g(q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *args)
     _close_all(gpu, cpu, ["grid_mass", "grid_momentum"])
 
@@ -239,60 +256,78 @@ def test_all_particles_in_one_cell(dtype):
 # --------------------------------------------------------------------------------------------------- launch hygiene
 
 
-def test_empty_input_returns_zeros():
-    p = _to(_particles(0, 2, torch.float64), "cuda")
+def test_empty_input_returns_zeros(dev):
+    p = _to(_particles(0, 2, torch.float64), dev)
     grid_mass, grid_mom = ops.p2g(p["x"], p["v"], p["C"], p["stress"], p["mass"], p["vol"], *_grid_args(2), DT)
     assert grid_mass.shape == tuple(RES) and grid_mom.shape == tuple(RES + [2])
-    assert grid_mass.is_cuda and float(grid_mass.abs().sum()) == 0.0 and float(grid_mom.abs().sum()) == 0.0
+    assert grid_mass.device.type == dev and float(grid_mass.abs().sum()) == 0.0 and float(grid_mom.abs().sum()) == 0.0
     out = ops.substep(*(p[k] for k in ("x", "v", "C", "F", "stress", "mass", "vol")), *_substep_args(2, False))
-    assert all(t.shape[0] == 0 and t.is_cuda for t in out)
+    assert all(t.shape[0] == 0 and t.device.type == dev for t in out)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_out_of_grid_particle_is_an_error_naming_it(order):
+def test_out_of_grid_particle_is_an_error_naming_it(order, dev):
     p = _particles(300, order, torch.float64)
     p["x"][137] = torch.tensor([ORIGIN[0] + 0.2 * DX, ORIGIN[1] + 5 * DX], dtype=torch.float64)  # below the margin
     p["x"][200] = torch.tensor([ORIGIN[0] + 100 * DX, ORIGIN[1]], dtype=torch.float64)
-    q = _to(p, "cuda")
+    q = _to(p, dev)
     names = ("x", "v", "C", "F", "stress", "mass", "vol")
     calls = {
         "p2g": lambda: ops.p2g(q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *_grid_args(order), DT),
         "p2g_mass": lambda: ops.p2g_mass(q["x"], q["mass"], *_grid_args(order)),
-        "g2p": lambda: ops.g2p(torch.zeros(RES + [2], dtype=torch.float64, device="cuda"), q["x"], ORIGIN, DX, order),
+        "g2p": lambda: ops.g2p(torch.zeros(RES + [2], dtype=torch.float64, device=dev), q["x"], ORIGIN, DX, order),
         "substep": lambda: ops.substep(*(q[k] for k in names), *_substep_args(order, True)),
-        "substep_backward": lambda: ops.substep_backward(q["x"], q["v"], q["C"], q["F"], *(q[k] for k in names),
-                                                         *_substep_args(order, True)),
+        "substep_backward": lambda: ops.substep_backward(q["x"], q["v"], q["C"], q["F"], q["v"], q["C"],
+                                                         *(q[k] for k in names), *_substep_args(order, True)),
     }
     for name, call in calls.items():
         with pytest.raises(ValueError, match=rf"mpmtorch\.{name}: particle 137 .*outside the grid"):
             call()
-    torch.cuda.synchronize()  # no asynchronous fault was left behind
+    _sync(dev)  # no asynchronous fault was left behind
 
 
-def test_non_finite_position_is_an_error():
+def test_non_finite_position_is_an_error(dev):
     p = _particles(100, 2, torch.float64)
     p["x"][42, 1] = float("nan")
-    q = _to(p, "cuda")
+    q = _to(p, dev)
     with pytest.raises(ValueError, match=r"particle 42 has a non-finite position"):
         ops.p2g(q["x"], q["v"], q["C"], q["stress"], q["mass"], q["vol"], *_grid_args(2), DT)
 
 
-def test_neo_hookean_with_inverted_F_is_an_error():
+@pytest.mark.parametrize("order", ORDERS)
+def test_public_functions_raise_typed_errors(order, dev):
+    """The device's status readback becomes the same typed exceptions as on the CPU (op, argument, index)."""
+    p = _particles(300, order, torch.float64)
+    p["x"][137] = torch.tensor([ORIGIN[0] + 0.2 * DX, ORIGIN[1] + 5 * DX], dtype=torch.float64)
+    q = _to(p, dev)
+    with pytest.raises(errors.OutOfGridError) as info:
+        mpmtorch.substep(*(q[k] for k in ("x", "v", "C", "F", "stress", "mass", "vol")), *_substep_args(order, True))
+    assert (info.value.op, info.value.argument, info.value.index) == ("mpmtorch.substep", "x", 137)
+    q["x"][137, 0] = float("nan")
+    with pytest.raises(errors.NonFiniteInputError) as info:
+        mpmtorch.p2g_mass(q["x"], q["mass"], *_grid_args(order))
+    assert (info.value.argument, info.value.index) == ("x", 137)
+
+
+def test_neo_hookean_with_inverted_F_is_an_error(dev):
     F, mu, lam, material = _materials(50, torch.float64)
     material[:] = 1
     F[17] = torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=torch.float64)
     with pytest.raises(ValueError, match=r"kirchhoff_stress: neo-Hookean .* particle 17 has J = -1"):
-        ops.kirchhoff_stress(F.cuda(), mu.cuda(), lam.cuda(), material.cuda())
+        ops.kirchhoff_stress(F.to(dev), mu.to(dev), lam.to(dev), material.to(dev))
 
 
-def test_mixed_devices_are_an_error():
+def test_mixed_devices_are_an_error(dev):
     p = _particles(10, 2, torch.float64)
+    other = "cpu" if dev == "cuda" else "meta"
     with pytest.raises(ValueError, match=r"mpmtorch\.p2g: v must be on"):
-        ops.p2g(p["x"].cuda(), p["v"], p["C"].cuda(), p["stress"].cuda(), p["mass"].cuda(), p["vol"].cuda(),
-                *_grid_args(2), DT)
+        ops.p2g(p["x"].to(dev), p["v"].to(other), p["C"].to(dev), p["stress"].to(dev), p["mass"].to(dev),
+                p["vol"].to(dev), *_grid_args(2), DT)
 
 
-def test_runs_on_current_device_and_stream():
+def test_runs_on_current_device_and_stream(dev):
+    if dev != "cuda":
+        pytest.skip("streams are CUDA's")
     p = _to(_particles(200, 2, torch.float64), "cuda")
     stream = torch.cuda.Stream()
     with torch.cuda.stream(stream):
@@ -305,57 +340,61 @@ def test_runs_on_current_device_and_stream():
 # --------------------------------------------------------------------------------------------------- gradcheck
 
 
-def _leaf(t):
-    return t.detach().cuda().requires_grad_(True)
+def _leaf(t, dev):
+    return t.detach().to(dev).requires_grad_(True)
+
+
+def _gradcheck(fn, inputs, dev):
+    # CUDA scatters add with atomics: repeated evaluations differ in the last bits (nondet_tol), float64 still.
+    return torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, nondet_tol=1e-12 if dev == "cuda" else 0.0)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_gradcheck_p2g(order):
+def test_gradcheck_p2g(order, dev):
     p = _particles(12, order, torch.float64, seed=5)
-    inputs = [_leaf(p[k]) for k in ("x", "v", "C", "stress", "mass", "vol")]
-    assert torch.autograd.gradcheck(lambda *a: ops.p2g(*a, *_grid_args(order), DT), inputs, eps=1e-6, atol=1e-5)
+    inputs = [_leaf(p[k], dev) for k in ("x", "v", "C", "stress", "mass", "vol")]
+    assert _gradcheck(lambda *a: ops.p2g(*a, *_grid_args(order), DT), inputs, dev)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_gradcheck_g2p(order):
+def test_gradcheck_g2p(order, dev):
     p = _particles(12, order, torch.float64, seed=6)
-    grid_v = _leaf(_randn_like(torch.empty(RES + [2], dtype=torch.float64), 8))
-    assert torch.autograd.gradcheck(lambda g, x: ops.g2p(g, x, ORIGIN, DX, order), [grid_v, _leaf(p["x"])],
-                                    eps=1e-6, atol=1e-5)
+    grid_v = _leaf(_randn_like(torch.empty(RES + [2], dtype=torch.float64), 8), dev)
+    assert _gradcheck(lambda g, x: ops.g2p(g, x, ORIGIN, DX, order), [grid_v, _leaf(p["x"], dev)], dev)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_gradcheck_p2g_mass(order):
+def test_gradcheck_p2g_mass(order, dev):
     p = _particles(12, order, torch.float64, seed=7)
-    assert torch.autograd.gradcheck(lambda x, m: ops.p2g_mass(x, m, *_grid_args(order)),
-                                    [_leaf(p["x"]), _leaf(p["mass"])], eps=1e-6, atol=1e-5)
+    assert _gradcheck(lambda x, m: ops.p2g_mass(x, m, *_grid_args(order)),
+                      [_leaf(p["x"], dev), _leaf(p["mass"], dev)], dev)
 
 
-def test_gradcheck_kirchhoff_stress():
+def test_gradcheck_kirchhoff_stress(dev):
     F, mu, lam, material = _materials(12, torch.float64, seed=8)
-    material = material.cuda()
-    assert torch.autograd.gradcheck(lambda F_, mu_, lam_: ops.kirchhoff_stress(F_, mu_, lam_, material),
-                                    [_leaf(F), _leaf(mu), _leaf(lam)], eps=1e-6, atol=1e-5)
+    material = material.to(dev)
+    assert _gradcheck(lambda F_, mu_, lam_: ops.kirchhoff_stress(F_, mu_, lam_, material),
+                      [_leaf(F, dev), _leaf(mu, dev), _leaf(lam, dev)], dev)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_gradcheck_substep(order):
+def test_gradcheck_substep(order, dev):
     p = _particles(12, order, torch.float64, seed=9)
-    inputs = [_leaf(p[k]) for k in ("x", "v", "C", "F", "stress", "mass", "vol")]
+    inputs = [_leaf(p[k], dev) for k in ("x", "v", "C", "F", "stress", "mass", "vol")]
     args = _substep_args(order, False)
-    assert torch.autograd.gradcheck(lambda *a: ops.substep(*a, *args), inputs, eps=1e-6, atol=1e-5)
+    assert _gradcheck(lambda *a: ops.substep(*a, *args), inputs, dev)
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_gradcheck_substep_clamped(order):
+def test_gradcheck_substep_clamped(order, dev):
     """With the clamp active for some particles (their dL/dx' component is cut)."""
     p = _particles(10, order, torch.float64, seed=11)
     lo_m = 0.5 if order == 2 else 1.0
     p["x"][:3, 1] = ORIGIN[1] + DX * (lo_m + 0.1)
     p["v"][:3] = torch.tensor([0.0, -300.0], dtype=torch.float64)
-    inputs = [_leaf(p[k]) for k in ("x", "v", "C", "F", "stress", "mass", "vol")]
+    inputs = [_leaf(p[k], dev) for k in ("x", "v", "C", "F", "stress", "mass", "vol")]
     args = _substep_args(order, True)
-    assert torch.autograd.gradcheck(lambda *a: ops.substep(*a, *args), inputs, eps=1e-6, atol=1e-5)
+    assert _gradcheck(lambda *a: ops.substep(*a, *args), inputs, dev)
 
 
 # --------------------------------------------------------------------------------------------------- rollout
@@ -372,7 +411,7 @@ def _rollout(p: dict, material: torch.Tensor, mu: torch.Tensor, lam: torch.Tenso
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_rollout_matches_cpu_forward_and_gradient(dtype):
+def test_rollout_matches_cpu_forward_and_gradient(dtype, dev):
     steps, order, n = 25, 2, 400
     p = _particles(n, order, dtype, seed=12)
     p["C"] = torch.zeros_like(p["C"])
@@ -383,7 +422,7 @@ def test_rollout_matches_cpu_forward_and_gradient(dtype):
     weights = _randn_like(p["x"], 13)
 
     results = {}
-    for device in ("cpu", "cuda"):
+    for device in ("cpu", dev):
         q = _to(p, device)
         v0 = q["v"].clone().requires_grad_(True)
         mu = mu0.to(device).requires_grad_(True)
@@ -393,7 +432,7 @@ def test_rollout_matches_cpu_forward_and_gradient(dtype):
         grad_v0, grad_mu = torch.autograd.grad(loss, [v0, mu])
         results[device] = (x, v, C, F, grad_v0, grad_mu)
     names = ["x_T", "v_T", "C_T", "F_T", "dL/dv_0", "dL/dmu"]
-    for a, e, name in zip(results["cuda"], results["cpu"], names):
+    for a, e, name in zip(results[dev], results["cpu"], names):
         # float32 error grows over the steps; 1e-4 relative L2 after 25 steps still separates a wrong kernel
         # (errors of order 1) from atomic-order noise (~1e-7 per step).
         _close(a, e, name, rel_l2_32=1e-4)

@@ -200,28 +200,31 @@ def test_substep_clamp_matches_reference(order, dtype):
 
 
 @pytest.mark.parametrize("order", ORDERS, ids=["quadratic", "cubic"])
-@pytest.mark.parametrize("op", ["substep", "kirchhoff_stress"])
-def test_hot_loop_functions_match_registered_autograd(op, order):
-    """mpmtorch.ops.functions.SubstepFunction / StressFunction (the simulator's lean autograd.Functions) call the same kernels
-    and backward ops as the torch.library autograd: bit-identical outputs and gradients."""
-    from mpmtorch.ops.functions import StressFunction, SubstepFunction
+@pytest.mark.parametrize("op", OPS)
+def test_public_functions_use_the_registered_autograd(op, order):
+    """The public functions and the simulator's substep_with go through the one autograd registration of
+    torch.ops.mpmtorch.* (csrc/autograd.cpp): bit-identical outputs and gradients, and the same grad_fn."""
+    from mpmtorch.ops.functions import substep_with
+    from mpmtorch.ops.params import SubstepParams
 
     if op == "kirchhoff_stress" and order == 3:
         pytest.skip("kirchhoff_stress has no spline order")
     ps = make_particles(n=64, grid=GRID_SMALL, order=order, kind="mixed", seed=13)
     tensors, params = op_inputs(op, ps, GRID_SMALL, order)
     out_ops, grad_ops = forward_backward(op, "ops", "compiled", tensors, params)
-    names = DIFF_INPUTS[op]
-    leaves = {k: (t.detach().clone().requires_grad_(True) if k in names else t) for k, t in tensors.items()}
+    out_pub, grad_pub = forward_backward(op, "public", "compiled", tensors, params)
+    for i, (a, b) in enumerate(zip(out_pub, out_ops)):
+        assert torch.equal(a, b), f"{op} output {i}"
+    for name in DIFF_INPUTS[op]:
+        assert torch.equal(grad_pub[name], grad_ops[name]), f"{op} grad_{name}"
+    leaves = {k: (t.detach().clone().requires_grad_(True) if k in DIFF_INPUTS[op] else t) for k, t in tensors.items()}
+    via_ops = call(op, "ops", "compiled", leaves, params)
+    via_public = call(op, "public", "compiled", leaves, params)
+    assert type(via_ops[0].grad_fn) is type(via_public[0].grad_fn)
     if op == "substep":
-        out = SubstepFunction.apply(*leaves.values(), tuple(params))
-    else:
-        out = (StressFunction.apply(*leaves.values(), ()),)
-    grads = torch.autograd.grad(out, [leaves[k] for k in names], random_like(out, 1))
-    for i, (a, b) in enumerate(zip(out, out_ops)):
-        assert torch.equal(a.detach(), b), f"{op} output {i}"
-    for name, g in zip(names, grads):
-        assert torch.equal(g, grad_ops[name]), f"{op} grad_{name}"
+        out = substep_with(*leaves.values(), SubstepParams.build(*params))
+        for i, (a, b) in enumerate(zip(out, out_ops)):
+            assert torch.equal(a.detach(), b), f"substep_with output {i}"
 
 
 # ------------------------------------------------------------------------------------------------ gradcheck

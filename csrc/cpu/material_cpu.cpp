@@ -18,7 +18,7 @@ struct CpuMaterial : CpuBackend {
     std::atomic<int64_t> first_bad{n};
     at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
       for (int64_t p = begin; p < end; ++p) {
-        Mat<T, 2> t;
+        Mat<T, 2> t = Mat<T, 2>::zero();
         const int32_t id = material[p];
         const bool ok = id >= 0 && id < kNumMaterials &&
                         kirchhoff_stress_2d<T>(id, Mat<T, 2>::load(F + p * 4), mu[p], lam[p], t);

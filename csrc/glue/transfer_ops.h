@@ -30,6 +30,17 @@ ParticleInputs<T, D> particle_inputs(const at::Tensor& x, const at::Tensor& v, c
           x.size(0)};
 }
 
+// The resolution of a velocity grid grid_v [*res, D], checked like a res argument.
+inline c10::IntArrayRef check_grid_v(const char* op, const at::Tensor& grid_v, const at::Tensor& x,
+                                     c10::ArrayRef<double> origin, double dx, int64_t order, int64_t D) {
+  TORCH_CHECK_VALUE(grid_v.dim() == D + 1 && grid_v.size(D) == D, op, ": grid_v must have shape [res..., ", D,
+                    "], got ", grid_v.sizes());
+  const auto res = grid_v.sizes().slice(0, D);
+  check_grid_args(op, origin, dx, res, order, D);
+  check_grid(op, "grid_v", grid_v, res, D, x);
+  return res;
+}
+
 template <typename B>
 struct TransferOps {
   static std::tuple<at::Tensor, at::Tensor> p2g(const at::Tensor& x, const at::Tensor& v, const at::Tensor& C,
@@ -98,11 +109,7 @@ struct TransferOps {
     const char* op = "mpmtorch.g2p";
     thread_status() = Status{};
     const int64_t D = check_positions(op, x);
-    TORCH_CHECK_VALUE(grid_v.dim() == D + 1 && grid_v.size(D) == D, op, ": grid_v must have shape [res..., ", D,
-                      "], got ", grid_v.sizes());
-    const auto res = grid_v.sizes().slice(0, D);
-    check_grid_args(op, origin, dx, res, order, D);
-    check_grid(op, "grid_v", grid_v, res, D, x);
+    const auto res = check_grid_v(op, grid_v, x, origin, dx, order, D);
     const int64_t n = x.size(0);
     const auto guard = B::guard(x);
     auto v = at::zeros({n, D}, x.options());
@@ -124,11 +131,7 @@ struct TransferOps {
     const char* op = "mpmtorch.g2p_backward";
     thread_status() = Status{};
     const int64_t D = check_positions(op, x);
-    TORCH_CHECK_VALUE(grid_v.dim() == D + 1 && grid_v.size(D) == D, op, ": grid_v must have shape [res..., ", D,
-                      "], got ", grid_v.sizes());
-    const auto res = grid_v.sizes().slice(0, D);
-    check_grid_args(op, origin, dx, res, order, D);
-    check_grid(op, "grid_v", grid_v, res, D, x);
+    const auto res = check_grid_v(op, grid_v, x, origin, dx, order, D);
     const int64_t n = x.size(0);
     const auto gv = grad_v.contiguous();
     const auto gC = grad_C.contiguous();

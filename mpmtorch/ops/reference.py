@@ -16,6 +16,7 @@ from typing import Sequence
 
 import torch
 
+from . import errors
 from .stencil import margins, width
 
 __all__ = [
@@ -58,14 +59,9 @@ def _check_inside(op: str, x: torch.Tensor, origin: Sequence[float], dx: float, 
     hi = torch.as_tensor([r - hi_m for r in res], dtype=x.dtype, device=x.device)
     bad = ~((xi >= lo_m) & (xi < hi)).all(dim=1)
     if bool(bad.any()):
-        p = int(torch.nonzero(bad)[0])
-        pos = tuple(float(c) for c in x[p])
-        if not all(torch.isfinite(x[p]).tolist()):
-            raise ValueError(f"{op}: particle {p} has a non-finite position x = {pos}.")
-        raise ValueError(
-            f"{op}: particle {p} at x = {pos} has a B-spline stencil outside the grid "
-            f"(grid origin {tuple(origin)}, dx {dx}, res {tuple(res)}, order {order})."
-        )
+        p = errors.first_index(bad)
+        kind = "out_of_grid" if bool(torch.isfinite(x[p]).all()) else "non_finite_input"
+        raise errors.from_status(op, kind, "x", p, x)
     return xi
 
 
@@ -153,7 +149,7 @@ _ROTATION_EPS = {torch.float32: 1e-6, torch.float64: 1e-12}
 
 
 def kirchhoff_stress(F, mu, lam, material):
-    """Kirchhoff stress tau [N, 2, 2] of the built-in materials (ids as in mpmtorch.materials)."""
+    """Kirchhoff stress tau [N, 2, 2] of the built-in materials (ids as in mpmtorch.materials); 2D only."""
     if F.shape[0] == 0:
         return _connected(torch.zeros_like(F), F, mu, lam)
     J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
@@ -175,18 +171,19 @@ def kirchhoff_stress(F, mu, lam, material):
     P = 2.0 * mu[:, None, None] * (F - R) + (lam * (J - 1.0))[:, None, None] * cof
     tau_fc = P @ F.transpose(1, 2)
     # neo-Hookean
-    if bool(((material == 1) & ~(J > 0)).any()):
-        p = int(torch.nonzero((material == 1) & ~(J > 0))[0])
-        raise ValueError(
-            f"mpmtorch.reference.kirchhoff_stress: neo-Hookean stress is undefined for J = det F <= 0, and particle "
-            f"{p} has J = {float(J[p])}."
-        )
+    invalid = (material < 0) | (material > 2)
+    undefined = (material == 1) & ~(J > 0)
+    if bool((invalid | undefined).any()):
+        # The first failing particle, as the kernels report it (an invalid id and an undefined stress alike).
+        p = errors.first_index(invalid | undefined)
+        if bool(invalid[p]):
+            raise errors.from_status("mpmtorch.reference.kirchhoff_stress", "invalid_material", "material", p,
+                                     material)
+        raise errors.from_status("mpmtorch.reference.kirchhoff_stress", "undefined_stress", "F", p, F)
     J_safe = torch.where(J > 0, J, torch.ones_like(J))
     tau_nh = mu[:, None, None] * (F @ F.transpose(1, 2) - eye) + (lam * torch.log(J_safe))[:, None, None] * eye
     # weakly compressible fluid
     tau_fl = ((lam + mu) * J * (J - 1.0))[:, None, None] * eye
-    if bool(((material < 0) | (material > 2)).any()):
-        raise ValueError("mpmtorch.reference.kirchhoff_stress: material ids must be 0, 1 or 2.")
     m = material[:, None, None]
     return torch.where(m == 0, tau_fc, torch.where(m == 1, tau_nh, tau_fl))
 

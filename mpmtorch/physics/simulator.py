@@ -32,7 +32,9 @@ from ..ops.extension import require
 from ..control.controls import ControlSchedule, apply_control
 from .grid import Grid, Walls
 from .materials import FixedCorotated, Material, Snow, clamp_singular_values_2d, lame_parameters
-from ..ops.functions import BACKENDS, StressFunction, SubstepFunction
+from ..ops.errors import NonFiniteInputError, NonFiniteOutputError, OpError, OutOfGridError
+from ..ops.functions import BACKENDS, StressFunction, substep_with
+from ..ops.params import SubstepParams
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
 from ..ops.stencil import margins
@@ -57,7 +59,7 @@ class Body:
     snow_groups: list = field(default_factory=list)  # [(Snow, index [n_k] int64)]
     reset_index: Optional[torch.Tensor] = None  # particles whose F is reset to sqrt(J) I
     mass_threshold: float = 0.0
-    substep_args: Optional[tuple] = None  # the substep op's non-tensor arguments, built once per rollout
+    substep_params: Optional[SubstepParams] = None  # the substep op's non-tensor arguments, built once per rollout
     mu_full: Optional[torch.Tensor] = None  # [N] mu and lam before zeroing for torch-stress particles: what
     lam_full: Optional[torch.Tensor] = None  # [N] those materials' own stress functions receive
 
@@ -232,15 +234,13 @@ class Simulator(nn.Module):
         """Advance one step. ``control`` [N, 2, 2] acts on F first (see mpmtorch.controls)."""
         F = state.F if control is None else apply_control(state.F, control, mode).contiguous()
         tau = self.stress(F, state.Jp, body)
-        args = body.substep_args
-        if args is None:
-            args = body.substep_args = (list(self.grid.origin), self.grid.dx, list(self.grid.res), self.order,
-                                        self.dt, list(self.gravity), self.drag, body.mass_threshold, self._wall_kind,
-                                        self._wall_band, self.out_of_domain == "clamp")
-        if self.backend == "compiled":
-            x, v, C, F_new = SubstepFunction.apply(state.x, state.v, state.C, F, tau, body.mass, body.vol, args)
-        else:
-            x, v, C, F_new = reference.substep(state.x, state.v, state.C, F, tau, body.mass, body.vol, *args)
+        params = body.substep_params
+        if params is None:
+            params = body.substep_params = SubstepParams.build(
+                self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
+                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp")
+        x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
+                                      backend=self.backend)
         Jp = state.Jp
         for m, idx in body.snow_groups:
             Fc, ratio = clamp_singular_values_2d(F_new[idx], 1.0 - m.theta_c, 1.0 + m.theta_s)
@@ -319,17 +319,14 @@ class Simulator(nn.Module):
             new = self.step(state, body, U, mode)
         except SimulationError:
             raise
-        except ValueError as exc:
-            msg = str(exc)
-            if "outside the grid" in msg or "non-finite position" in msg:
-                kind = OutOfDomainError if "outside the grid" in msg else NonFiniteError
-                raise kind(f"step {t}: {msg}", t, "x", state.detach()) from exc
-            if "non-finite" in msg:
-                quantity = "v" if "velocity v" in msg else ("C" if "affine" in msg else "F")
-                raise NonFiniteError(f"step {t}: {msg}", t, quantity, state.detach()) from exc
-            if "neo-Hookean" in msg:
-                raise SimulationError(f"step {t}: {msg}", t, "F", state.detach()) from exc
-            raise
+        except OutOfGridError as exc:
+            raise OutOfDomainError(f"step {t}: {exc}", t, exc.argument, state.detach()) from exc
+        except (NonFiniteInputError, NonFiniteOutputError) as exc:
+            # Outputs are named as the op names them (v_new, C_new, F_new); the quantity is the state's field.
+            quantity = exc.argument.removesuffix("_new")
+            raise NonFiniteError(f"step {t}: {exc}", t, quantity, state.detach()) from exc
+        except OpError as exc:  # an undefined stress (neo-Hookean at J <= 0) or an invalid material id
+            raise SimulationError(f"step {t}: {exc}", t, exc.argument, state.detach()) from exc
         if self.check_finite and (self.backend == "reference" or body.torch_groups or body.snow_groups
                                   or body.reset_index is not None):
             # The compiled substep checks its own outputs; what runs after it in torch (torch stress, plastic
