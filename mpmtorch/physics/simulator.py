@@ -33,7 +33,9 @@ from ..ops import reference
 from ..ops.extension import require
 from .grid import Grid, Walls
 from .materials import FixedCorotated, Material, lame_parameters
-from ..ops.functions import BACKENDS, StressFunction, SubstepFunction
+from ..ops.errors import NonFiniteInputError, NonFiniteOutputError, OpError, OutOfGridError
+from ..ops.functions import BACKENDS, StressFunction, substep_with
+from ..ops.params import SubstepParams
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
 from ..ops.stencil import margins
@@ -61,7 +63,7 @@ class Body:
     reset_groups: list = field(default_factory=list)  # ... reset
     plastic_state: dict = field(default_factory=dict)  # name -> the Material whose initial_plastic creates it
     mass_threshold: float = 0.0
-    substep_args: Optional[tuple] = None  # the substep op's non-tensor arguments, built once per rollout
+    substep_params: Optional[SubstepParams] = None  # the substep op's non-tensor arguments, built once per rollout
     mu_full: Optional[torch.Tensor] = None  # [N] mu and lam before zeroing for torch-stress particles: what
     lam_full: Optional[torch.Tensor] = None  # [N] those materials' own stress functions receive
     applied: dict = field(default_factory=dict)  # control key -> control step whose values this body carries
@@ -305,15 +307,13 @@ class Simulator(nn.Module):
         on the state before it (see :meth:`rollout`)."""
         F = state.F
         tau = self.stress(F, state.plastic, body)
-        args = body.substep_args
-        if args is None:
-            args = body.substep_args = (list(self.grid.origin), self.grid.dx, list(self.grid.res), self.order,
-                                        self.dt, list(self.gravity), self.drag, body.mass_threshold, self._wall_kind,
-                                        self._wall_band, self.out_of_domain == "clamp")
-        if self.backend == "compiled":
-            x, v, C, F_new = SubstepFunction.apply(state.x, state.v, state.C, F, tau, body.mass, body.vol, args)
-        else:
-            x, v, C, F_new = reference.substep(state.x, state.v, state.C, F, tau, body.mass, body.vol, *args)
+        params = body.substep_params
+        if params is None:
+            params = body.substep_params = SubstepParams.build(
+                self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
+                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp")
+        x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
+                                      backend=self.backend)
         plastic = state.plastic
         if body.project_groups:
             plastic = dict(plastic)
@@ -397,17 +397,14 @@ class Simulator(nn.Module):
             new = self.step(acted, body)
         except SimulationError:
             raise
-        except ValueError as exc:
-            msg = str(exc)
-            if "outside the grid" in msg or "non-finite position" in msg:
-                kind = OutOfDomainError if "outside the grid" in msg else NonFiniteError
-                raise kind(f"step {t}: {msg}", t, "x", state.detach()) from exc
-            if "non-finite" in msg:
-                quantity = "v" if "velocity v" in msg else ("C" if "affine" in msg else "F")
-                raise NonFiniteError(f"step {t}: {msg}", t, quantity, state.detach()) from exc
-            if "neo-Hookean" in msg:
-                raise SimulationError(f"step {t}: {msg}", t, "F", state.detach()) from exc
-            raise
+        except OutOfGridError as exc:
+            raise OutOfDomainError(f"step {t}: {exc}", t, exc.argument, state.detach()) from exc
+        except (NonFiniteInputError, NonFiniteOutputError) as exc:
+            # Outputs are named as the op names them (v_new, C_new, F_new); the quantity is the state's field.
+            quantity = exc.argument.removesuffix("_new")
+            raise NonFiniteError(f"step {t}: {exc}", t, quantity, state.detach()) from exc
+        except OpError as exc:  # an undefined stress (neo-Hookean at J <= 0) or an invalid material id
+            raise SimulationError(f"step {t}: {exc}", t, exc.argument, state.detach()) from exc
         if self.check_finite and (self.backend == "reference" or body.torch_side):
             # The compiled substep checks its own outputs; what runs after it in torch (torch stress, plastic
             # projection, the fluid's F reset) and the reference path are checked here. v first: x' = x + dt v'.
