@@ -90,6 +90,13 @@ def _extension(with_cuda: bool):
         extra_inc = os.environ.get("MPMTORCH_CUDA_EXTRA_INCLUDE")
         if extra_inc:
             include_dirs += extra_inc.split(os.pathsep)
+        else:
+            # torch's pip wheels bring the CUDA headers torch's own headers include in nvidia/cu<major>/include,
+            # beside torch, where nvcc does not look.
+            wheel_inc = os.path.join(os.path.dirname(os.path.dirname(torch.__file__)), "nvidia",
+                                     "cu" + torch.version.cuda.split(".")[0], "include")
+            if os.path.isdir(wheel_inc):
+                include_dirs.append(wheel_inc)
         return CUDAExtension(
             "mpmtorch._C",
             cpu_sources + cuda_sources,

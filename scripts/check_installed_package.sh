@@ -21,7 +21,9 @@ t0=$(date +%s)
 step() { echo "check_installed_package: $1 ($(( $(date +%s) - t0 )) s)"; }
 quiet_pip() { "$@" --quiet --disable-pip-version-check > "$tmp/pip.log" 2>&1 || { tail -n 40 "$tmp/pip.log"; return 1; }; }
 
-# 1. The sdist, then the wheel built from it, both with build isolation.
+# 1. The sdist, then the wheel built from it, both with build isolation. (Not from the checkout: its build/ folder
+# would shadow the `build` package.)
+cd "$tmp"
 "$PY_HOST" -c "import build" 2>/dev/null || quiet_pip "$PY_HOST" -m pip install build
 "$PY_HOST" -m build --outdir "$tmp/dist" "$REPO" > "$tmp/build.log" 2>&1 || { cat "$tmp/build.log"; exit 1; }
 sdist=$(ls "$tmp"/dist/mpmtorch-*.tar.gz)
