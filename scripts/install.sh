@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Installs mpmtorch and what it needs on a fresh CPU machine: torch 2.13.0 (CPU), the Python dependencies, and the
-# C++ extension built against that torch (--no-build-isolation: an isolated build would fetch another torch).
+# C++ extension built in place against that torch. A plain `pip install -e .` (build isolation on) builds against
+# the same torch too (see build_backend/mpmtorch_backend.py); --no-build-isolation here only skips creating the
+# isolated build environment, since the build tools (setuptools, wheel, ninja) are installed just above.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
