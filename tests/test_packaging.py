@@ -114,3 +114,32 @@ def test_the_build_recorded_the_running_torch():
         pytest.skip("mpmtorch/_build_info.py is absent: the extension was built before setup.py recorded it")
     assert _build_info.TORCH_VERSION == RUNNING
     assert _build_info.CUDA_VERSION in (None, torch.version.cuda)
+
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BACKEND_DIR = os.path.join(REPO, "build_backend")
+needs_checkout = pytest.mark.skipif(not os.path.isdir(BACKEND_DIR), reason="runs in a source checkout only")
+
+
+@needs_checkout
+def test_build_system_requires_no_torch():
+    """Isolation must not install a torch of its own: the backend builds against the target environment's."""
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    with open(os.path.join(REPO, "pyproject.toml"), "rb") as f:
+        build_system = tomllib.load(f)["build-system"]
+    assert build_system["build-backend"] == "mpmtorch_backend" and build_system["backend-path"] == ["build_backend"]
+    assert not [r for r in build_system["requires"] if r.lower().startswith("torch")]
+
+
+@needs_checkout
+def test_backend_finds_this_interpreters_torch_outside_an_overlay(monkeypatch):
+    sys.path.insert(0, BACKEND_DIR)
+    try:
+        import mpmtorch_backend
+    finally:
+        sys.path.remove(BACKEND_DIR)
+    # What pip's isolation does to the hook process: PYTHONPATH points at the overlay. The probe must see past it.
+    monkeypatch.setenv("PYTHONPATH", "/nonexistent-build-overlay")
+    found = mpmtorch_backend._probe(sys.executable)
+    assert found is not None and found["torch"] == os.path.dirname(torch.__file__)
+    assert tuple(found["python"]) == sys.version_info[:2]
