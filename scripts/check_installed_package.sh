@@ -71,7 +71,7 @@ test -f "$tmp/out/simulate/final.npz"
 step "mpmtorch-morph (quality=draft, 16 cells) and mpmtorch-simulate ran from the installed wheel"
 
 # A slice of the tests, copied out of the repository so that only the installed package can be imported.
-cp -r "$REPO/tests" "$tmp/run/tests"
+cp -r "$REPO/tests" "$REPO/README.md" "$tmp/run/"  # tests/test_sim_api.py runs the README's example
 "$PY" -m pytest -q -p no:cacheprovider tests/test_packaging.py tests/test_ops_bad_input.py tests/test_sim_api.py \
     > "$tmp/pytest.log" 2>&1 || { cat "$tmp/pytest.log"; exit 1; }
 step "tests from outside the repository: $(tail -n 1 "$tmp/pytest.log")"
