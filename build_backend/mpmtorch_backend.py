@@ -77,7 +77,10 @@ def _probe(python: str) -> dict | None:
 
 
 def _use_target_torch() -> None:
-    if importlib.util.find_spec("torch") is not None:
+    spec = importlib.util.find_spec("torch")
+    if spec is not None:
+        print(f"mpmtorch build: compiling against the target environment's torch in {os.path.dirname(spec.origin)} "
+              "(importable in the build process: no isolation)", file=sys.stderr)
         return
     candidates = [
         ("MPMTORCH_TORCH_PYTHON", os.environ.get("MPMTORCH_TORCH_PYTHON")),
