@@ -79,7 +79,7 @@ def _probe(python: str) -> dict | None:
 def _use_target_torch() -> None:
     spec = importlib.util.find_spec("torch")
     if spec is not None:
-        print(f"mpmtorch build: compiling against the target environment's torch in {os.path.dirname(spec.origin)} "
+        print(f"mpmtorch build: compiling against the target environment's torch in {os.path.dirname(spec.origin or 'torch')} "
               "(importable in the build process: no isolation)", file=sys.stderr)
         return
     candidates = [
