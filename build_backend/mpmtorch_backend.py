@@ -79,8 +79,9 @@ def _probe(python: str) -> dict | None:
 def _use_target_torch() -> None:
     spec = importlib.util.find_spec("torch")
     if spec is not None:
-        print(f"mpmtorch build: compiling against the target environment's torch in {os.path.dirname(spec.origin or 'torch')} "
-              "(importable in the build process: no isolation)", file=sys.stderr)
+        where = os.path.dirname(spec.origin or "torch")
+        print(f"mpmtorch build: compiling against the target environment's torch in {where} (importable in the "
+              "build process: no isolation)", file=sys.stderr)
         return
     candidates = [
         ("MPMTORCH_TORCH_PYTHON", os.environ.get("MPMTORCH_TORCH_PYTHON")),
