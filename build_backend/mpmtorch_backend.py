@@ -53,7 +53,8 @@ def _parent_python() -> str | None:
     except OSError:
         return None
     # Never run a non-Python parent (a shell would execute the probe's -c argument as shell code).
-    if not re.fullmatch(r"(python|pypy)[0-9.]*", exe) or not re.fullmatch(r"(python|pypy)[0-9.]*", os.path.basename(argv0)):
+    python_name = re.compile(r"(python|pypy)[0-9.]*")
+    if not python_name.fullmatch(exe) or not python_name.fullmatch(os.path.basename(argv0)):
         return None
     if os.sep in argv0:
         return argv0 if os.path.isabs(argv0) else os.path.join(os.readlink(f"{proc}/cwd"), argv0)

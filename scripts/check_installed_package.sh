@@ -81,8 +81,9 @@ if "$PY" -c "import torch; torch.__version__ = '2.12.1+cpu'; import mpmtorch" > 
   echo "check_installed_package: import mpmtorch under a mismatched torch did not refuse" >&2; exit 1
 fi
 sentence=$(tail -n 1 "$tmp/mismatch.log")
+built="the compiled extension was built with torch ${TORCH_PIN}+cpu"
 case "$sentence" in
-  *"TorchMismatchError: mpmtorch: the compiled extension was built with torch ${TORCH_PIN}+cpu"*"but this environment has torch 2.12.1+cpu"*"pip install"*) ;;
+  *"TorchMismatchError: mpmtorch: $built"*"but this environment has torch 2.12.1+cpu"*"pip install"*) ;;
   *) cat "$tmp/mismatch.log"; echo "check_installed_package: unexpected refusal under a mismatched torch" >&2; exit 1 ;;
 esac
 step "mismatched torch refused: ${sentence#*TorchMismatchError: }"

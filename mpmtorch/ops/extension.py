@@ -124,4 +124,6 @@ def available() -> bool:
 def require(op: str) -> None:
     if not _loaded:
         hint = "" if isinstance(_error, TorchMismatchError) else f" {BUILD_HINT}"
-        raise RuntimeError(f"{op}: backend='compiled' needs the compiled extension, which is not loaded ({_error}).{hint}")
+        raise RuntimeError(
+            f"{op}: backend='compiled' needs the compiled extension, which is not loaded ({_error}).{hint}"
+        )
