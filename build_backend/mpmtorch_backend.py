@@ -89,10 +89,11 @@ def _use_target_torch() -> None:
         ("the hook's interpreter outside the build overlay", sys.executable),
         ("the build frontend's interpreter", _parent_python()),
     ]
-    looked = []
+    looked, probed = [], set()
     for label, python in candidates:
-        if not python:
+        if not python or python in probed:
             continue
+        probed.add(python)
         found = _probe(python)
         if found is None or found["torch"] is None:
             looked.append(f"{python} ({label}): no torch")
@@ -105,7 +106,8 @@ def _use_target_torch() -> None:
         print(f"mpmtorch build: compiling against the target environment's torch in {found['torch']} "
               f"(found through {label}: {python})", file=sys.stderr)
         return
-    raise RuntimeError(
+    # SystemExit: the frontend shows the message without a traceback of this file.
+    raise SystemExit(
         "mpmtorch: the build compiles against the torch of the environment it installs into, and found none; install "
         "the torch you will run first (e.g. `pip install torch==2.13.0`; supported: torch>=2.13,<2.15), or set "
         "MPMTORCH_TORCH_PYTHON to an interpreter that has it. Looked at: " + "; ".join(looked or ["nothing"])
