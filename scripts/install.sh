@@ -8,6 +8,14 @@ PY=${PYTHON:-python3}
 "$PY" -m pip install --quiet --disable-pip-version-check numpy "hydra-core>=1.3" hydra-joblib-launcher tensorboard \
     pillow tqdm "moviepy<2" matplotlib trimesh pytest setuptools wheel ninja
 "$PY" -m pip install --quiet --disable-pip-version-check --no-build-isolation --no-deps -e .
+# --with-sweeps: the sweep launchers (the `ray` and `slurm` extras) that tests/test_sweeps.py runs on.
+# hydra-ray-launcher 1.2.2 pins cloudpickle<3 for its AWS launcher only, while joblib 1.6 (the joblib launcher) needs
+# cloudpickle>=3: the plugin goes in without its pins, beside the Ray it needs.
+if [ "${1:-}" = "--with-sweeps" ]; then
+    "$PY" -m pip install --quiet --disable-pip-version-check "ray[default]==2.61.0" "submitit==1.5.4" \
+        "hydra-submitit-launcher==1.2.0"
+    "$PY" -m pip install --quiet --disable-pip-version-check --no-deps "hydra-ray-launcher==1.2.2"
+fi
 # pyenv serves console scripts through shims, made by a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash || true; fi
 "$PY" -c "import mpmtorch; print('mpmtorch', mpmtorch.__version__, 'built and importable')"
