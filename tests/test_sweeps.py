@@ -33,9 +33,10 @@ from mpmtorch.app.sweep_summary import SweepSummaryError, SweepSummaryWarning, c
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REQUIRE_LAUNCHERS = os.environ.get("MPMTORCH_REQUIRE_SWEEP_LAUNCHERS") == "1"
-# 2 optimizers x 2 iteration budgets: a sweep whose runs differ in both time and loss.
+# 2 control modes x 2 iteration budgets of Algorithm 1, whose runs differ in both time and loss. (Adam is left out:
+# its first iteration alone costs ~5 s here, 10x an Algorithm 1 iteration at this size.)
 SWEEP = ["quality=draft", "sim.n_cells=16", "sim.steps=20", "control.stride=10", "logging=quiet",
-         "logging.render_px=32", "sim.threads=1", "optim=algorithm1,adam", "optim.max_iterations=1,3"]
+         "logging.render_px=32", "sim.threads=1", "control=add,multiply", "optim.max_iterations=1,3"]
 SWEEP_TIMEOUT_S = 400
 RAY_START_TIMEOUT_S = 180
 
@@ -81,8 +82,8 @@ def _check_sweep(sweep_dir: str) -> None:
     sweep_summary.main([sweep_dir])
     with open(os.path.join(sweep_dir, sweep_summary.DEFAULT_CSV)) as f:
         rows = list(csv.DictReader(f))
-    assert {(r["optim"], r["optim.max_iterations"]) for r in rows} == {
-        ("algorithm1", "1"), ("algorithm1", "3"), ("adam", "1"), ("adam", "3")}
+    assert {(r["control"], r["optim.max_iterations"]) for r in rows} == {
+        ("add", "1"), ("add", "3"), ("multiply", "1"), ("multiply", "3")}
     assert any(r["pareto"] == "True" for r in rows)
     assert os.path.getsize(os.path.join(sweep_dir, sweep_summary.DEFAULT_PLOT)) > 0
 
