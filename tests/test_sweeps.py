@@ -177,6 +177,59 @@ def test_submitit_local_sweep(tmp_path):
     print(f"submitit_local sweep of 4 jobs: {wall:.1f} s")
 
 
+# ------------------------------------------------------------------------------------------------ README
+
+
+def _readme_cluster_commands() -> list[list[str]]:
+    """The `mpmtorch-morph -m` commands of the README's Clusters section, as argument lists."""
+    import shlex
+
+    text = open(os.path.join(REPO, "README.md")).read()
+    section = text[text.index("### Clusters"):]
+    section = section[:section.index("\n## ")]
+    joined = section.replace("\\\n", " ")
+    return [shlex.split(line.replace("$SWEEP", "").replace("$USER", "user"))[2:]
+            for line in joined.splitlines() if line.startswith("mpmtorch-morph -m ")]
+
+
+def test_readme_sweep_is_the_tested_one():
+    import re
+    import shlex
+
+    text = open(os.path.join(REPO, "README.md")).read()
+    m = re.search(r'^SWEEP="([^"]*)"', text, flags=re.M)
+    assert m and shlex.split(m.group(1)) == SWEEP
+
+
+@pytest.mark.parametrize("launcher,target", [
+    ("submitit_slurm", "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"),
+    ("ray_cluster", "hydra_plugins.hydra_ray_launcher.ray_launcher.RayLauncher")])
+def test_readme_cluster_commands_compose(launcher, target):
+    """The Slurm and multi-node Ray commands cannot run here; their launcher options must at least compose."""
+    _need("hydra_plugins.hydra_submitit_launcher" if launcher.startswith("submitit") else
+          "hydra_plugins.hydra_ray_launcher", "slurm" if launcher.startswith("submitit") else "ray")
+    from hydra import compose, initialize_config_dir
+
+    from mpmtorch.app.config import register_configs
+
+    commands = [c for c in _readme_cluster_commands() if f"hydra/launcher={launcher}" in c]
+    assert commands, f"README's Clusters section has no hydra/launcher={launcher} command"
+    register_configs()
+    with initialize_config_dir(config_dir=os.path.join(REPO, "mpmtorch", "configs"), version_base="1.3"):
+        for args in commands:
+            cfg = compose(config_name="morph", overrides=args, return_hydra_config=True)
+            assert cfg.hydra.launcher._target_ == target
+            if launcher == "ray_cluster":
+                address = next(a for a in args if a.startswith("hydra.launcher.ray.init.address=")).split("=", 1)[1]
+                assert cfg.hydra.launcher.ray.init.address == address
+                assert cfg.hydra.launcher.ray.init.object_store_memory is None
+            else:
+                assert cfg.hydra.launcher.cpus_per_task == cfg.sim.threads == 4
+                assert list(cfg.hydra.launcher.setup) == ["source ~/venvs/mpmtorch/bin/activate"]
+    if launcher == "ray_cluster":  # the multi-node command and the loopback one tested above
+        assert len(commands) == 2
+
+
 # ------------------------------------------------------------------------------------------------ summary
 
 
