@@ -113,13 +113,14 @@ def ray_head():
     # Short: Ray's socket paths under the temp dir must fit in 107 bytes, which pytest's tmp_path may not.
     tmp = tempfile.mkdtemp(prefix="mpmray-")
     token_path = os.path.join(tmp, "auth_token")
-    # Ray >= 2.5x refuses to start a head without an authentication token; this one lives only as long as the test.
+    # Token authentication, which Ray 2.61 turns on by default (and 2.60 does not: RAY_AUTH_MODE=token makes both
+    # agree); this token lives only as long as the test.
     fd = os.open(token_path, os.O_WRONLY | os.O_CREAT, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(secrets.token_hex(32))
     # RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 is Ray's single-machine mode: without it Ray swaps 127.0.0.1 for the
     # machine's outward address; with it every Ray process binds and talks on loopback only.
-    env = _job_env(RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", RAY_AUTH_TOKEN_PATH=token_path,
+    env = _job_env(RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=token_path,
                    RAY_USAGE_STATS_ENABLED="0")
     gcs, node_manager, object_manager, client, agent, agent_grpc, metrics, runtime_env = _free_ports(8)
     cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--block",
