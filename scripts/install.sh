@@ -15,11 +15,18 @@ PY=${PYTHON:-python3}
 # --with-sweeps: the sweep launchers (the `ray` and `slurm` extras) that tests/test_sweeps.py runs on.
 # hydra-ray-launcher 1.2.2 pins cloudpickle<3 for its AWS launcher only, while joblib 1.6 (the joblib launcher) needs
 # cloudpickle>=3: the plugin goes in without its pins, beside the Ray it needs.
-if [ "${1:-}" = "--with-sweeps" ]; then
-    "$PY" -m pip install --quiet --disable-pip-version-check "ray[default]==2.61.0" "submitit==1.5.4" \
-        "hydra-submitit-launcher==1.2.0"
-    "$PY" -m pip install --quiet --disable-pip-version-check --no-deps "hydra-ray-launcher==1.2.2"
-fi
+# --with-peers: Warp and Taichi (the `peers` extra), for the peer benchmark and its float64 agreement test.
+for option in "$@"; do
+    case "$option" in
+        --with-sweeps)
+            "$PY" -m pip install --quiet --disable-pip-version-check "ray[default]==2.61.0" "submitit==1.5.4" \
+                "hydra-submitit-launcher==1.2.0"
+            "$PY" -m pip install --quiet --disable-pip-version-check --no-deps "hydra-ray-launcher==1.2.2" ;;
+        --with-peers)
+            "$PY" -m pip install --quiet --disable-pip-version-check "warp-lang==1.19.0" "taichi==1.7.4" ;;
+        *) echo "install.sh: unknown option $option (known: --with-sweeps, --with-peers)" >&2; exit 2 ;;
+    esac
+done
 # pyenv serves console scripts through shims, made by a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash || true; fi
 "$PY" -c "import mpmtorch; print('mpmtorch', mpmtorch.__version__, 'built and importable')"
