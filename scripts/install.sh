@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 "$PY" -m pip install --quiet --disable-pip-version-check "torch==2.13.0"
 "$PY" -m pip install --quiet --disable-pip-version-check numpy "hydra-core>=1.3" hydra-joblib-launcher tensorboard \
-    pillow tqdm "moviepy<2" matplotlib trimesh pytest setuptools wheel ninja
+    pillow tqdm "moviepy<2" matplotlib trimesh pytest setuptools wheel ninja "pot==0.9.7"
 "$PY" -m pip install --quiet --disable-pip-version-check --no-build-isolation --no-deps -e .
 # pyenv serves console scripts through shims, made by a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash || true; fi

@@ -15,12 +15,14 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from ..shapes import primitives as shp
-from ..control.controls import ControlSchedule
+from ..control.controls import ControlSchedule, Controls
 from ..physics.grid import Grid, Walls
 from ..control.losses import CompositeLoss, WeightedTerm
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
 from ..physics.stability import cfl_dt
+from ..shapes.images import image_colors
+from . import registry
 from .config import PARTICLE_KEYS, SOLVER_APP_KEYS, TERM_APP_KEYS
 
 # Keys of a shape option the app reads itself (its name, the split); the rest are arguments of its factory.
@@ -82,7 +84,18 @@ def make_particles(scene_cfg, material_cfg, grid: Grid, dtype: torch.dtype, seed
                              density=scene_cfg.density, E=material_cfg.E, nu=material_cfg.nu, dtype=dtype)
     if any(float(v) != 0.0 for v in scene_cfg.velocity):
         p.v = torch.tensor(list(scene_cfg.velocity), dtype=dtype).expand(p.n, 2).clone()
+    if scene_cfg.get("color", False):
+        p.color = picture_colors(body, p.x).to(dtype)
     return p
+
+
+def picture_colors(image_cfg, x: torch.Tensor) -> torch.Tensor:
+    """RGB [N, 3] of an image shape option's picture at points x [N, 2], placed as the shape places its mask."""
+    if image_cfg["shape"] != "image":
+        raise ValueError(f"colours come from a picture: shape {image_cfg['shape']!r} is not an image")
+    return image_colors(os.path.expanduser(str(image_cfg.path)), x, center=list(image_cfg.center),
+                        size=list(image_cfg.size), threshold=float(image_cfg.threshold), invert=bool(image_cfg.invert),
+                        mode=str(image_cfg.mode))
 
 
 def make_material(material_cfg):
@@ -114,10 +127,13 @@ def target_region(target_cfg) -> shp.Shape:
 
 
 def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
-                       body: Optional[Particles] = None) -> tuple[torch.Tensor, torch.Tensor, shp.Shape]:
+                       body: Optional[Particles] = None, refine: int = 1) -> tuple[torch.Tensor, torch.Tensor, shp.Shape]:
     """Target positions [M, 2], masses [M] (unit density) and the target Shape (see :func:`target_region`).
 
-    Without ``body``: the lattice points of the target Shape (the scene's lattice). With ``body`` and
+    Without ``body``: the lattice points of the target Shape at ``target.ppc`` points per cell of the grid refined
+    ``refine`` times (report §6.2: a finer target grid compares against a target sampled as finely, so thin features
+    the simulation lattice misses are there to match); with target.mass_from_image each point weighs the ink of its
+    pixel. With ``body`` and
     target_cfg.kind=body: the body's particles mapped one-to-one, x -> c + scale (x - c) + offset (c the centre of
     ``region``, which is the body's shape), so M = N and row p is particle p's target (the position loss)."""
     if body is not None and getattr(target_cfg, "kind", "region") == "body":
@@ -128,21 +144,44 @@ def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
         # mapped body weighs what the body weighs.
         return x, body.vol.detach().to(dtype).clone(), target_region(target_cfg)
     region = target_region(target_cfg)
-    x = shp.sample_points(region, grid.dx, ppc=target_cfg.ppc, seed=seed, dtype=dtype)
+    dx = grid.dx / int(refine)
+    x = shp.sample_points(region, dx, ppc=target_cfg.ppc, seed=seed, dtype=dtype)
     if x.shape[0] == 0:
         raise ValueError(f"target {target_cfg.region.shape!r} holds no lattice point at this resolution; make it "
                          f"larger or raise sim.n_cells")
-    mass = torch.full((x.shape[0],), grid.dx * grid.dx / target_cfg.ppc, dtype=dtype)
+    mass = torch.full((x.shape[0],), dx * dx / target_cfg.ppc, dtype=dtype)
+    if target_cfg.get("mass_from_image", False):
+        ink = 1.0 - picture_colors(target_cfg.region, x).to(dtype).mean(1)
+        mass = mass * ink.clamp_min(1e-3)
     return x, mass, region
 
 
+def target_refine(loss_cfg) -> int:
+    """The finest ``target_refine`` of the loss terms in use (the target point cloud is sampled at that density)."""
+    return max([int(loss_cfg[n].get("target_refine", 1)) for n in loss_cfg if float(loss_cfg[n].weight) > 0] + [1])
+
+
+def make_target_colors(target_cfg, target_x: torch.Tensor) -> Optional[torch.Tensor]:
+    """RGB [M, 3] of an image target's picture at the target points, None for other targets."""
+    r = target_cfg.region
+    if getattr(target_cfg, "kind", "region") != "region" or r.get("shape") != "image":
+        return None
+    return picture_colors(r, target_x).to(target_x.dtype)
+
+
 def make_loss(loss_cfg, grid: Grid, particles: Particles, target_x, target_mass, order: int, backend: str,
-              density: float = 1.0) -> CompositeLoss:
+              density: float = 1.0, controls: Optional[Controls] = None,
+              target_color: Optional[torch.Tensor] = None) -> CompositeLoss:
     """The weighted terms of ``loss_cfg`` with weight > 0. Each term's partial gets the run-time arguments its
-    signature asks for: target_x [M, 2], target_mass [M] (times the density), grid (refined by its
-    ``target_refine``), mass [N] of the particles, order, backend."""
-    runtime = {"target_x": target_x, "target_mass": target_mass * density, "mass": particles.mass, "order": order,
-               "backend": backend}
+    signature asks for: target_x [M, 2], target_mass [M] (times the density), target_color [M, 3] (image targets),
+    grid (refined by its ``target_refine``), mass [N] of the particles (with a mass control among ``controls``:
+    its ``final_mass``, a callable), body_x [N, 2] and color [N, 3] of the particles, order, backend."""
+    mass = particles.mass
+    for c in (controls or ()):
+        if callable(getattr(c, "final_mass", None)):
+            mass = c.final_mass
+    runtime = {"target_x": target_x, "target_mass": target_mass * density, "mass": mass, "order": order,
+               "backend": backend, "body_x": particles.x, "color": particles.color, "target_color": target_color}
     terms = []
     for name in loss_cfg:
         term = loss_cfg[name]
@@ -166,6 +205,26 @@ def make_controls(control_cfg, steps: int, particles: Particles) -> ControlSched
     if control_cfg.mode == "set" and particles.F is not None and 0 in controls.controls:
         controls.controls[0] = particles.F.detach().clone()
     return controls
+
+
+def make_control_set(cfg, steps: int, particles: Particles) -> Controls:
+    """The controls ``cfg.controls`` names (registry.CONTROL_KINDS), optimized together: F from ``cfg.control``
+    (:func:`make_controls`), the others from their option nodes (registry.CONTROL_OPTIONS), each partial completed
+    with what its signature asks for of (steps, E0, nu0, mass0, requires_grad)."""
+    runtime = {"steps": steps, "E0": particles.E.detach(), "nu0": particles.nu.detach(),
+               "mass0": particles.mass.detach(), "requires_grad": False}
+    items = []
+    for kind in cfg.controls:
+        node = cfg[registry.CONTROL_OPTIONS[kind]]
+        if kind == "F":
+            items.append(make_controls(node, steps, particles))
+            continue
+        partial = _build(node)
+        wanted = inspect.signature(partial).parameters
+        bound = getattr(partial, "keywords", {})
+        kwargs = {k: v for k, v in runtime.items() if k in wanted and k not in bound}
+        items.append(partial(**kwargs))
+    return Controls(items)
 
 
 def make_solver(optim_cfg):

@@ -137,6 +137,7 @@ class SceneConfig:
     jitter: float = 0.0
     density: float = 1.0
     velocity: List[float] = field(default_factory=lambda: [0.0, 0.0])
+    color: bool = False  # particles carry the colour of the body's picture (an image body; report §6.5)
 
 
 @dataclass
@@ -150,6 +151,9 @@ class TargetConfig:
     kind: str = "region"
     scale: float = 1.0  # kind=body
     offset: List[float] = field(default_factory=lambda: [0.0, 0.0])  # kind=body, world units
+    # An image target: each target point weighs the ink (1 - luminance) of its pixel, so dark regions are heavy
+    # (compare with loss=density; report §6.6).
+    mass_from_image: bool = False
 
 
 # --------------------------------------------------------------------------------------------------------- materials
@@ -219,6 +223,31 @@ class ControlConfig:
     stride: int = 10
 
 
+@dataclass
+class MaterialControlConfig:
+    """The material-parameter control (``controls`` names ``material``): per-particle E = E0 exp(b tanh(s/b)) and
+    nu in ``nu_range``, set every ``stride`` steps and held (mpmtorch.control.MaterialControl)."""
+
+    _target_: str = target_name(registry.CONTROL_KINDS["material"].every)
+    _partial_: bool = True
+    stride: int = 10
+    # Bound on |log(E / E0)|: a stiffer body needs a smaller dt (this keeps dt from the initial E within CFL 1).
+    max_log_ratio: Optional[float] = 1.0
+    nu_range: List[float] = field(default_factory=lambda: [-0.95, 0.495])
+
+
+@dataclass
+class MassControlConfig:
+    """The mass control (``controls`` names ``mass``): per-particle m = m0 exp(b tanh(s/b)), with the total kept
+    (a softmax) if ``conserve`` (mpmtorch.control.MassControl)."""
+
+    _target_: str = target_name(registry.CONTROL_KINDS["mass"].every)
+    _partial_: bool = True
+    stride: int = 0  # 0: one control at step 0, held for the whole horizon
+    conserve: bool = True
+    max_log_ratio: Optional[float] = 3.0
+
+
 # ------------------------------------------------------------------------------------------------------------ losses
 
 
@@ -256,6 +285,34 @@ class DeformationTermConfig(TermConfig):
     _target_: str = target_name(registry.loss_terms()["deformation"])
 
 
+@dataclass
+class DensityTermConfig(TermConfig):
+    _target_: str = target_name(registry.loss_terms()["density"])
+    penalty: float = 1.0
+    normalize: bool = True
+    target_refine: int = 1
+
+
+@dataclass
+class OTPositionTermConfig(TermConfig):
+    """Position loss against any target point cloud, matched by optimal transport (report §6.1)."""
+
+    _target_: str = target_name(registry.loss_terms()["ot_position"])
+    method: str = "auto"  # emd (exact), sinkhorn (entropic), auto (exact up to exact_max points per side)
+    reg: float = 0.01  # entropic regularization, relative to the mean squared distance
+    rematch_every: int = 0  # re-match every that many iterations; 0: once at the start
+    exact_max: int = 2000
+
+
+@dataclass
+class ColorTermConfig(TermConfig):
+    """Colour grid loss against an image target's colours (report §6.5); needs scene.color=true."""
+
+    _target_: str = target_name(registry.loss_terms()["color"])
+    penalty: float = 1.0
+    target_refine: int = 1
+
+
 # Keys of a loss term the app reads itself; the rest are constructor arguments.
 TERM_APP_KEYS = ("weight", "target_refine")
 
@@ -268,6 +325,9 @@ class LossConfig:
     position: PositionTermConfig = field(default_factory=PositionTermConfig)
     velocity: VelocityTermConfig = field(default_factory=VelocityTermConfig)
     deformation: DeformationTermConfig = field(default_factory=DeformationTermConfig)
+    density: DensityTermConfig = field(default_factory=DensityTermConfig)
+    ot_position: OTPositionTermConfig = field(default_factory=OTPositionTermConfig)
+    color: ColorTermConfig = field(default_factory=ColorTermConfig)
 
 
 assert {f.name for f in dataclasses.fields(LossConfig)} == set(registry.loss_terms()), "a loss term has no schema"
@@ -331,6 +391,11 @@ class MorphConfig:
     material: Any = MISSING  # a material option (schema/material/<name>)
     sim: SimConfig = field(default_factory=SimConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    # The controls optimized together, by kind (registry.CONTROL_KINDS): F (options in `control`), material
+    # (`material_control`), mass (`mass_control`); e.g. controls=[F,material] or controls=[material].
+    controls: List[str] = field(default_factory=lambda: ["F"])
+    material_control: MaterialControlConfig = field(default_factory=MaterialControlConfig)
+    mass_control: MassControlConfig = field(default_factory=MassControlConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: Any = MISSING  # an optim option (schema/optim/<name>)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -448,11 +513,38 @@ def validate_common(cfg) -> None:
     _check(cfg.scene.ppc > 0, "scene.ppc", "must be positive")
     _check(0 <= cfg.scene.jitter <= 1, "scene.jitter", "must be in [0, 1]")
     _check(cfg.scene.density > 0, "scene.density", "must be positive")
+    _check(not cfg.scene.get("color", False) or cfg.scene.body.shape == "image", "scene.color",
+           "colours come from the body's picture: scene.color=true needs an image body (scene=image)")
     validate_shape(cfg.scene.body, "scene.body", body=True)
     lg = cfg.logging
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")
     _check(16 <= lg.render_px <= 2048, "logging.render_px", "must be in [16, 2048]")
+
+
+# Loss terms that say how to arrive, not where: a loss needs another term besides them.
+PENALTY_TERMS = ("velocity", "deformation")
+
+
+def validate_controls(cfg) -> None:
+    """The ``controls`` list and the options of the kinds it names."""
+    kinds = registry.CONTROL_KINDS
+    names = list(cfg.controls)
+    _check(len(names) >= 1, "controls", f"needs at least one control kind of {list(kinds)}")
+    _check(len(set(names)) == len(names), "controls", f"names a kind twice: {names}")
+    for name in names:
+        _check(name in kinds, "controls", f"unknown control kind {name!r}; known: {list(kinds)}")
+    mc = cfg.material_control
+    _check(mc.stride >= 1, "material_control.stride", f"must be >= 1, got {mc.stride}")
+    _check(mc.max_log_ratio is None or mc.max_log_ratio > 0, "material_control.max_log_ratio", "must be > 0 or null")
+    _check(len(mc.nu_range) == 2 and -1 < mc.nu_range[0] < mc.nu_range[1] < 0.5, "material_control.nu_range",
+           f"must be [lo, hi] with -1 < lo < hi < 0.5, got {list(mc.nu_range)}")
+    if "material" in names:
+        _check(mc.nu_range[0] < cfg.material.nu < mc.nu_range[1], "material.nu",
+               f"must lie inside material_control.nu_range {list(mc.nu_range)}, got {cfg.material.nu}")
+    ms = cfg.mass_control
+    _check(ms.stride >= 0, "mass_control.stride", f"must be >= 0, got {ms.stride}")
+    _check(ms.max_log_ratio is None or ms.max_log_ratio > 0, "mass_control.max_log_ratio", "must be > 0 or null")
 
 
 def chain_target(region, override, key: str):
@@ -486,9 +578,25 @@ def validate(cfg) -> None:
     weights = {name: ls[name].weight for name in ls}
     for name, w in weights.items():
         _check(w >= 0, f"loss.{name}.weight", f"must be >= 0, got {w}")
-    _check(weights["grid_mass"] + weights["position"] > 0, "loss", "needs grid_mass.weight > 0 or position.weight > 0")
-    _check(ls.grid_mass.penalty >= 0, "loss.grid_mass.penalty", "must be >= 0")
-    _check(1 <= ls.grid_mass.target_refine <= 8, "loss.grid_mass.target_refine", "must be an integer in [1, 8]")
+    shape_terms = [n for n in weights if n not in PENALTY_TERMS]
+    _check(sum(weights[n] for n in shape_terms) > 0, "loss", f"needs one of {shape_terms} with weight > 0 (the "
+           f"penalties {list(PENALTY_TERMS)} alone do not say where to go)")
+    for name in ("grid_mass", "density", "color"):
+        _check(ls[name].penalty >= 0, f"loss.{name}.penalty", "must be >= 0")
+        _check(1 <= ls[name].target_refine <= 8, f"loss.{name}.target_refine", "must be an integer in [1, 8]")
+    ot_cfg = ls.ot_position
+    _check(ot_cfg.method in ("auto", "emd", "sinkhorn"), "loss.ot_position.method",
+           f"must be one of auto, emd, sinkhorn, got {ot_cfg.method!r}")
+    _check(ot_cfg.reg > 0, "loss.ot_position.reg", f"must be positive, got {ot_cfg.reg}")
+    _check(ot_cfg.rematch_every >= 0, "loss.ot_position.rematch_every", "must be >= 0")
+    _check(ot_cfg.exact_max >= 1, "loss.ot_position.exact_max", "must be >= 1")
+    if weights["color"] > 0:
+        _check(cfg.scene.color, "scene.color", "loss.color needs particles that carry colour: scene.color=true")
+        _check(tg.region.shape == "image" and tg.kind == "region", "target.region.shape",
+               "loss.color needs an image target (target=image) to take its colours from")
+    _check(not tg.mass_from_image or (tg.region.shape == "image" and tg.kind == "region"), "target.mass_from_image",
+           "weighs target points by their picture's ink: it needs an image target (target=image)")
+    validate_controls(cfg)
     op = cfg.optim
     solvers = registry.solvers()
     _check(op.algorithm in solvers, "optim.algorithm", f"must be one of {list(solvers)}, got {op.algorithm!r}")
@@ -528,10 +636,20 @@ def check_resumable(out_dir: str) -> None:
                           f"resume under this layout. Rerun it with overwrite=true, or under another run_name")
 
 
+def data_path(name: str) -> str:
+    """The absolute path of ``name`` in the package's data folder (mpmtorch/data)."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", str(name))
+    if not os.path.exists(path):
+        raise ConfigError(f"${{mpmtorch_data:{name}}}: no file {name!r} in {os.path.dirname(path)}")
+    return path
+
+
 def register_configs() -> None:
     """Register the schemas with Hydra's ConfigStore (called by the app entry points, not at import)."""
     from hydra.core.config_store import ConfigStore
 
+    # ${mpmtorch_data:NAME}: a file shipped in mpmtorch/data (the pictures of the named experiments).
+    OmegaConf.register_new_resolver("mpmtorch_data", data_path, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="morph_schema", node=MorphConfig)
     cs.store(name="simulate_schema", node=SimulateConfig)

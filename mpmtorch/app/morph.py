@@ -121,16 +121,18 @@ def _hparams(cfg) -> dict:
 
 def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body) -> dict:
     target_cfg = _stage_target(cfg, stage)
-    target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
+    target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body,
+                                                             refine=build.target_refine(cfg.loss))
     if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
         raise ConfigError(f"config key 'loss.position': a position loss needs a one-to-one target, but target "
                           f"{target_cfg.region.shape!r} has {target_x.shape[0]} points for {particles.n} particles; "
                           f"set target.kind=body (e.g. target=scaled_body)")
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
-    loss = build.make_loss(cfg.loss, grid, particles, target_x, target_mass, int(cfg.sim.order), cfg.sim.backend,
-                           float(cfg.scene.density))
     steps = int(cfg.sim.steps)
-    controls = build.make_controls(cfg.control, steps, particles)
+    controls = build.make_control_set(cfg, steps, particles)
+    loss = build.make_loss(cfg.loss, grid, particles, target_x, target_mass, int(cfg.sim.order), cfg.sim.backend,
+                           float(cfg.scene.density), controls=controls,
+                           target_color=build.make_target_colors(target_cfg, target_x))
     solver = build.make_solver(cfg.optim)
     problem = ControlProblem(sim, particles, steps, controls, loss, checkpoint_every=int(cfg.sim.checkpoint_every))
     fp = _fingerprint(cfg, stage, particles.n)
@@ -167,6 +169,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
             if rec.iteration % cfg.logging.image_every == 0:
                 tb.image("frames/final_vs_target", step, pictures_ctx.final_vs_target(final.x, particles.mass))
         tb.scalars(step, values)
+        if loss.tracks_iterations:
+            loss.on_iteration(rec.iteration, problem.final_state())  # e.g. OT re-matching every k iterations
         save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": False})
         if progress is not None:
             progress.update(1)
@@ -192,6 +196,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     if stage < int(cfg.chain):
         save_state(os.path.join(out_dir, f"final_stage{stage}.npz"), particles, r.final)
     shape_metrics = pictures_ctx.shape_metrics(r.final.x, particles.mass, target_x)
+    if particles.color is not None:  # particles that carry paint (report §6.5): the painting before and after
+        pictures.write_color_pictures(out_dir, stage, pictures_ctx, particles, r.final.x)
     metrics = {
         "stage": stage,
         "iterations": solver.iteration,

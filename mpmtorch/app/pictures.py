@@ -57,6 +57,18 @@ class PictureContext:
         }
 
 
+def write_color_pictures(out_dir: str, stage: int, ctx: PictureContext, particles, final_x: torch.Tensor) -> None:
+    """colors_stage<k>.png: the colour renderings of the particles as they start and as they end, side by side."""
+    def frame(x):
+        return render.render_colors(x.detach(), particles.mass, particles.color, ctx.grid.origin, ctx.grid.dx,
+                                    ctx.grid.res, ctx.order, reference_density=ctx.rest_density,
+                                    pixels_per_cell=ctx.ppc_px, extent=ctx.extent, drop_outside=True,
+                                    backend=ctx.backend)
+
+    pic = render.panel([frame(particles.x), frame(final_x)], ["start", "end"])
+    render.save_png(pic, os.path.join(out_dir, f"colors_stage{stage}.png"))
+
+
 def stack_frames(frames: Sequence[np.ndarray]) -> np.ndarray:
     """[T, H, W, 3] uint8 (empty [0, 1, 1, 3] if there are no frames)."""
     if not frames:

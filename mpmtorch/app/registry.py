@@ -13,6 +13,8 @@ from typing import Callable
 
 from ..control import controls as _controls
 from ..control import losses as _losses
+from ..control.mass_control import MassControl
+from ..control.material_control import MaterialControl
 from ..control.solvers import Algorithm1, JointOptimizer
 from ..physics.materials import Material, TorchStress
 from ..shapes import primitives as _shp
@@ -81,3 +83,8 @@ def loss_terms() -> dict[str, type]:
 
 
 CONTROL_MODES = _controls.CONTROL_MODES
+
+# The control kinds the app composes (`controls=[F,material,mass]`), by kind; each kind's options live in its own
+# config node (CONTROL_OPTIONS), built as a partial completed at run time with what its signature asks for.
+CONTROL_KINDS: dict[str, type] = {"F": _controls.FControl, "material": MaterialControl, "mass": MassControl}
+CONTROL_OPTIONS: dict[str, str] = {"F": "control", "material": "material_control", "mass": "mass_control"}

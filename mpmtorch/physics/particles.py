@@ -6,7 +6,9 @@ advances: x, v, C, F and, only where a used material declares one, its named pla
 ratio Jp).
 
 Shapes: N particles, D = 2. x, v [N, D] (world units, units/s); C, F [N, D, D]; mass [N]; vol [N] (area);
-material [N] int64 index into the scene's material list; E [N] Young's modulus (Pa); nu [N] Poisson ratio.
+material [N] int64 index into the scene's material list; E [N] Young's modulus (Pa); nu [N] Poisson ratio;
+color [N, 3] optional RGB in [0, 1] (paint the particles carry, report §6.5: None costs nothing; the simulator
+never reads it, losses and renderings do).
 """
 
 from __future__ import annotations
@@ -90,6 +92,16 @@ class Particles:
     v: Optional[torch.Tensor] = None  # [N, D], zero if None
     F: Optional[torch.Tensor] = None  # [N, D, D], identity if None
     C: Optional[torch.Tensor] = None  # [N, D, D], zero if None
+    color: Optional[torch.Tensor] = None  # [N, 3] RGB in [0, 1]; None: no colour
+
+    def __post_init__(self):
+        c = self.color
+        if c is not None and (not isinstance(c, torch.Tensor) or c.dim() != 2 or c.shape[1] != 3
+                              or c.shape[0] != self.x.shape[0]):
+            raise ValueError(f"Particles: color must be an [N, 3] tensor with N = {self.x.shape[0]}, got "
+                             f"{list(c.shape) if isinstance(c, torch.Tensor) else type(c).__name__}")
+        if c is not None and c.numel() and not bool(((c >= 0) & (c <= 1)).all()):
+            raise ValueError("Particles: color must lie in [0, 1] (RGB)")
 
     @property
     def n(self) -> int:
@@ -137,6 +149,7 @@ class Particles:
             v=join(self.v, other.v, lambda p: torch.zeros_like(p.x)),
             F=join(self.F, other.F, lambda p: torch.eye(D, dtype=p.dtype, device=p.x.device).expand(p.n, D, D).clone()),
             C=join(self.C, other.C, lambda p: p.x.new_zeros(p.n, D, D)),
+            color=join(self.color, other.color, lambda p: p.x.new_ones(p.n, 3)),  # uncoloured particles: white
         )
 
     def with_state(self, state: State) -> "Particles":

@@ -87,6 +87,11 @@ class Body:
         mu, lam = lame_parameters(E, nu)
         return self.with_lame(mu, lam, applied)
 
+    def with_mass(self, mass: torch.Tensor, applied: Optional[dict] = None) -> "Body":
+        """This body with particle masses ``mass`` [N] (positive; e.g. from a mass control), ``applied`` merged into
+        :attr:`applied`. The grid's empty-node threshold stays the body's (absolute) one."""
+        return replace(self, mass=mass.contiguous(), applied={**self.applied, **(applied or {})})
+
 
 def _kernel_lame(mu: torch.Tensor, lam: torch.Tensor, torch_groups: list) -> tuple[torch.Tensor, torch.Tensor]:
     if not torch_groups:

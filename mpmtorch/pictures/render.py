@@ -36,6 +36,7 @@ __all__ = [
     "density_field",
     "density_to_rgb",
     "render_mass",
+    "render_colors",
     "scalar_to_rgb",
     "mask_to_rgb",
     "render_points",
@@ -186,6 +187,35 @@ def render_mass(x: torch.Tensor, mass: torch.Tensor, origin: Sequence[float], dx
         peak = float(rho.max()) if rho.numel() else 0.0
         reference_density = peak if peak > 0 else 1.0
     return density_to_rgb(rho, reference_density, zero=zero, low=low, high=high)
+
+
+def render_colors(x: torch.Tensor, mass: torch.Tensor, color: torch.Tensor, origin: Sequence[float], dx: float,
+                  res: Sequence[int], order: int = 2, *, reference_density: Optional[float] = None,
+                  pixels_per_cell: int = DEFAULT_PIXELS_PER_CELL, extent: Optional[Sequence[float]] = None,
+                  drop_outside: bool = False, backend: str = "compiled") -> np.ndarray:
+    """The colour rendering of particles that carry paint (report §6.5): uint8 [H, W, 3], y up.
+
+    Each pixel shows the mass-weighted mean colour of the particles there, ``sum_p N m_p c_p / sum_p N m_p`` (the
+    same B-spline field as :func:`density_field`, one per channel), over white paper in proportion to the density
+    ``rho / reference_density`` (clipped to 1; default: the picture's largest density), so thin paint is pale.
+    x [N, 2], mass [N], color [N, 3] RGB in [0, 1].
+    """
+    if not isinstance(color, torch.Tensor) or color.dim() != 2 or color.shape[1] != 3 or color.shape[0] != x.shape[0]:
+        raise ValueError(f"render_colors: color must be an [{x.shape[0]}, 3] tensor")
+    with torch.no_grad():
+        m = mass.detach().to(x.dtype)
+        kw = dict(pixels_per_cell=pixels_per_cell, extent=extent, drop_outside=drop_outside, backend=backend)
+        rho = density_field(x.detach(), m, origin, dx, res, order, **kw)
+        ink = torch.stack([density_field(x.detach(), m * (1.0 - color[:, k].to(x.dtype)), origin, dx, res, order,
+                                         **kw) for k in range(3)], -1)  # [H, W, 3]
+    if reference_density is None:
+        peak = float(rho.max()) if rho.numel() else 0.0
+        reference_density = peak if peak > 0 else 1.0
+    # The mean ink of the paint there, laid on with opacity rho / reference_density.
+    mean_ink = ink / rho.clamp_min(1e-300)[..., None]
+    cover = (rho / float(reference_density)).clamp(0.0, 1.0)[..., None]
+    rgb = 1.0 - (mean_ink * cover).clamp(0.0, 1.0)
+    return (rgb.cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------------- points

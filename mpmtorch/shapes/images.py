@@ -26,7 +26,8 @@ import numpy as np
 
 from .primitives import MaskShape, Size
 
-__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "read_image", "image_mask", "mask_from_image", "image_shape"]
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "read_image", "image_mask", "mask_from_image", "image_shape",
+           "image_colors"]
 
 # Images above 4096 x 4096 pixels are refused: a target shape never needs them, and a crafted file may be a bomb.
 MAX_IMAGE_SIDE = 4096
@@ -145,3 +146,39 @@ def image_shape(path: Union[str, os.PathLike], center: Sequence[float] = (0.5, 0
     return MaskShape(mask, center, size, crop=crop, name=f"image({os.path.basename(os.fspath(path))})")
 
 
+
+
+def image_colors(path: Union[str, os.PathLike], x, center: Sequence[float] = (0.5, 0.5), size: Size = 0.5,
+                 threshold: float = 0.5, invert: bool = False, mode: str = "auto", crop: bool = True,
+                 max_pixels: int = MAX_IMAGE_PIXELS, max_side: int = MAX_IMAGE_SIDE):
+    """RGB colours [N, 3] in [0, 1] (float64 tensor) of the picture at ``path`` at world points x [N, 2], the
+    picture placed exactly as :func:`image_shape` with the same arguments places its mask (so particles sampled from
+    that shape take the colour of the pixel they sit on: report §6.5, particles that carry paint). Points outside
+    the picture are white. Transparent pixels are composited over white. Raises ValueError (naming the file) if the
+    picture is all white: it holds no paint."""
+    import torch
+
+    from .primitives import _as_points
+
+    name = os.fspath(path)
+    img = np.asarray(read_image(path, max_pixels, max_side)).astype(np.float64) / 255.0  # [H, W, 4]
+    rgb = img[..., :3] * img[..., 3:] + (1.0 - img[..., 3:])  # over white paper
+    if float(rgb.min()) >= 1.0:
+        raise ValueError(f"image file {name!r} is all white: it holds no paint to colour particles with")
+    mask = mask_from_image((img * 255.0 + 0.5).astype(np.uint8), threshold, invert, mode, name=f"image file {name!r}")
+    if crop:
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        rgb = rgb[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        mask = mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    shape = MaskShape(mask, center, size, crop=False)
+    p = _as_points(x, "image_colors")
+    (cx, cy), (hx, hy) = shape.center, shape.half_size
+    H, W = mask.shape
+    col = torch.floor(((p[:, 0] - cx) / hx + 1.0) * (W / 2.0))
+    row = (H - 1) - torch.floor(((p[:, 1] - cy) / hy + 1.0) * (H / 2.0))
+    ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = (row.clamp(0, H - 1) * W + col.clamp(0, W - 1)).to(torch.int64)
+    table = torch.from_numpy(np.ascontiguousarray(rgb.reshape(-1, 3)))
+    out = table[flat]
+    out[~ok] = 1.0
+    return out
