@@ -74,7 +74,9 @@ def _instantiate(cfg):
         assert build.make_shape(cfg.scene.body).contains(particles.x).all()
     if "target" in cfg:
         tx, tm, _ = build.make_target_points(cfg.target, grid, dtype, 0, body=particles)
-        loss = build.make_loss(cfg.loss, grid, particles, tx, tm, cfg.sim.order, cfg.sim.backend)
+        loss = build.make_loss(cfg.loss, grid, particles, tx, tm, cfg.sim.order, cfg.sim.backend,
+                               controls=build.make_control_set(cfg, cfg.sim.steps, particles),
+                               target_color=build.make_target_colors(cfg.target, tx))
         for name in cfg.loss:
             term = loss.term(name)
             if cfg.loss[name].weight > 0:

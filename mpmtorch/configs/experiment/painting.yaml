@@ -7,7 +7,7 @@
 defaults:
   - override /scene: image
   - override /target: image
-  - override /loss: color
+  - override /loss: grid_mass
   - override /optim: algorithm1
 scene:
   color: true
@@ -18,6 +18,10 @@ target:
   region:
     path: ${mpmtorch_data:painting_b.png}
     size: [0.5, 0.5]
+loss:
+  color:  # the colour grid loss beside the grid-mass loss
+    weight: 1.0
+    penalty: 1.0
 optim:
   max_iterations: 10
 run_name: painting
