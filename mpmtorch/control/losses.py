@@ -186,6 +186,8 @@ class OTPositionLoss:
     y_p = sum_j P_pj y^_j / sum_j P_pj, a target point itself for the exact plan of equal counts and weights. The
     plan is computed from ``body_x`` (the body as it starts) and, with ``rematch_every = k > 0``, recomputed from
     the final state every k solver iterations (:meth:`on_iteration`); between matchings the matches are constants.
+    A re-match changes the loss function itself: a solver's record of earlier losses (Algorithm 1's relative-decrease
+    stop, JointOptimizer's best iterate) compares values of different matchings across it.
 
     Args:
         target_x: [M, 2] target points; target_mass: [M] their weights. body_x: [N, 2] the particles' positions
