@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import os
 import typing
 from dataclasses import dataclass, field
@@ -31,6 +32,12 @@ BACKENDS = ("compiled", "reference")
 DTYPES = ("float32", "float64")
 OUT_OF_DOMAIN = ("clamp", "error")
 NONFINITE = ("skip", "stop")
+# Beyond these a run cannot work (a grid or horizon that cannot be allocated, masses whose squares under/overflow
+# in the losses, a CFL step that underflows): refused with the key instead of failing deep inside.
+MAX_CELLS = 4096
+MAX_STEPS = 10_000_000
+DENSITY_RANGE = (1e-30, 1e30)
+MAX_SPEED = 1e100
 
 
 class ConfigError(ValueError):
@@ -423,8 +430,8 @@ def validate_common(cfg) -> None:
     """Unknown keys, unset values and range checks of what morph and simulate share (after Hydra's type checks)."""
     check_keys(cfg)
     sim, mat = cfg.sim, cfg.material
-    _check(sim.n_cells >= 8, "sim.n_cells", f"must be >= 8, got {sim.n_cells}")
-    _check(sim.steps >= 1, "sim.steps", f"must be >= 1, got {sim.steps}")
+    _check(8 <= sim.n_cells <= MAX_CELLS, "sim.n_cells", f"must be in [8, {MAX_CELLS}], got {sim.n_cells:.3g}")
+    _check(1 <= sim.steps <= MAX_STEPS, "sim.steps", f"must be in [1, {MAX_STEPS:.0e}], got {sim.steps:.3g}")
     _check(sim.dt is None or sim.dt > 0, "sim.dt", f"must be positive or null, got {sim.dt}")
     _check(0 < sim.cfl <= 1, "sim.cfl", f"must be in (0, 1], got {sim.cfl}")
     _check(len(sim.gravity) == 2, "sim.gravity", "needs 2 entries")
@@ -447,7 +454,12 @@ def validate_common(cfg) -> None:
     _check(cfg.control.stride >= 1, "control.stride", f"must be >= 1, got {cfg.control.stride}")
     _check(cfg.scene.ppc > 0, "scene.ppc", "must be positive")
     _check(0 <= cfg.scene.jitter <= 1, "scene.jitter", "must be in [0, 1]")
-    _check(cfg.scene.density > 0, "scene.density", "must be positive")
+    _check(DENSITY_RANGE[0] <= cfg.scene.density <= DENSITY_RANGE[1], "scene.density",
+           f"must be in [{DENSITY_RANGE[0]:.0e}, {DENSITY_RANGE[1]:.0e}] (squared masses in the losses under/overflow "
+           f"beyond), got {cfg.scene.density:.3g}")
+    _check(len(cfg.scene.velocity) == 2 and all(math.isfinite(v) and abs(v) <= MAX_SPEED for v in cfg.scene.velocity),
+           "scene.velocity", f"needs 2 finite entries of magnitude <= {MAX_SPEED:.0e} (the CFL step of a faster body "
+           f"underflows to 0), got {list(cfg.scene.velocity)}")
     validate_shape(cfg.scene.body, "scene.body", body=True)
     lg = cfg.logging
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "

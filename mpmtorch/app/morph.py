@@ -19,26 +19,65 @@ from dataclasses import replace
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..control.checkpoint import config_fingerprint, load_checkpoint, load_controls_into, save_checkpoint
+from ..control.checkpoint import (CheckpointError, config_fingerprint, load_checkpoint, load_controls_into,
+                                  save_checkpoint)
 from ..control.solvers import ControlProblem
-from ..shapes.pointcloud_io import load_particles
+from ..shapes.pointcloud_io import check_body, load_particles
 from . import build
 from . import pictures
 from .config import ConfigError, check_resumable, validate
 from .entry import hydra_main
-from .outputs import guard_run_dir, save_controls, save_state, write_json
+from .outputs import RunDirectoryError, guard_run_dir, save_controls, save_state, write_json
+from .rundir import RunDirLock, commit
 from .tensorboard import TensorBoardLogger
 
 # Keys that do not change the optimization: a checkpoint written under other values of these is still resumable.
+# The config hash drops the top-level ones (as it always has, so older checkpoints keep their hash); a resume whose
+# hash differs compares the stored config key by key and ignores every key under RESULT_NEUTRAL_KEYS.
 NON_PROBLEM_KEYS = ("resume", "overwrite", "logging", "output_root", "run_name")
+RESULT_NEUTRAL_KEYS = NON_PROBLEM_KEYS + ("sim.threads",)
+
+
+class RunFailedError(ValueError):
+    """The run finished but did not optimize anything (every trial non-finite, or it never left its start)."""
+
+
+def _plain(cfg: DictConfig) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True)
 
 
 def _fingerprint(cfg: DictConfig, stage: int, n: int) -> dict:
-    plain = OmegaConf.to_container(cfg, resolve=True)
+    plain = _plain(cfg)
     for k in NON_PROBLEM_KEYS:
         plain.pop(k, None)
     return {"config": config_fingerprint(plain), "stage": stage, "n_particles": n, "steps": int(cfg.sim.steps),
             "mode": cfg.control.mode, "stride": int(cfg.control.stride)}
+
+
+def _checkpoint_path(out_dir: str, stage: int) -> str:
+    return os.path.join(out_dir, f"checkpoint_stage{stage}.pt")
+
+
+def _load_resumable(cfg: DictConfig, out_dir: str, n: int) -> dict:
+    """Every checkpoint of the run, verified (checksum, fields, problem) before anything is written: stage -> data."""
+    plain = _plain(cfg)
+    previous = None
+    resolved = os.path.join(out_dir, "config_resolved.yaml")
+    if os.path.exists(resolved):
+        try:
+            previous = OmegaConf.to_container(OmegaConf.load(resolved), resolve=False)
+        except Exception:  # unreadable: only the hash comparison remains
+            previous = None
+    loaded = {}
+    for stage in range(1, int(cfg.chain) + 1):
+        path = _checkpoint_path(out_dir, stage)
+        if os.path.exists(path):
+            loaded[stage] = load_checkpoint(path, _fingerprint(cfg, stage, n), config=plain,
+                                            ignore=RESULT_NEUTRAL_KEYS, fallback_config=previous)
+    if not loaded:
+        raise RunDirectoryError(f"resume=true: run directory {out_dir} holds no checkpoint of stages 1 to "
+                                f"{int(cfg.chain)}; nothing to resume")
+    return loaded
 
 
 def _stage_target(cfg: DictConfig, stage: int):
@@ -51,9 +90,16 @@ def _stage_target(cfg: DictConfig, stage: int):
 
 
 def run_morph(cfg: DictConfig, out_dir: str) -> dict:
-    """Run a (possibly chained) morph optimization described by ``cfg``, writing into ``out_dir``. Returns metrics."""
+    """Run a (possibly chained) morph optimization described by ``cfg``, writing into ``out_dir``. Returns metrics.
+
+    The run owns ``out_dir`` while it runs (a second run is refused, see :mod:`.rundir`), and writes nothing into it
+    before every check (config, directory state, checkpoints for resume=true) has passed."""
     validate(cfg)
-    os.makedirs(out_dir, exist_ok=True)
+    with RunDirLock(out_dir):
+        return _run_morph(cfg, out_dir)
+
+
+def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
     guard_run_dir(out_dir, cfg.resume, cfg.overwrite)
     if cfg.resume:
         check_resumable(out_dir)
@@ -61,16 +107,22 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
         torch.set_num_threads(int(cfg.sim.threads))
     torch.manual_seed(int(cfg.seed))
     dtype = build.DTYPES[cfg.sim.dtype]
-    with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
     grid = build.make_grid(cfg.sim)
     if cfg.init_from:
         src = os.path.join(os.path.expanduser(cfg.init_from), "final.npz")
         if not os.path.exists(src):
             raise FileNotFoundError(f"init_from={cfg.init_from}: no final.npz there; point it at a finished morph run")
         particles = _to_dtype(load_particles(src).particles, dtype)
+        check_body(particles, src)
     else:
         particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
+        if cfg.scene.body.shape == "file":
+            check_body(particles, os.path.expanduser(cfg.scene.body.path))
+    resumed = _load_resumable(cfg, out_dir, particles.n) if cfg.resume else {}
+    # Every check has passed: from here on the run writes.
+    commit(out_dir, cfg)
+    with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
+        f.write(OmegaConf.to_yaml(cfg, resolve=True))
     save_state(os.path.join(out_dir, "initial.npz"), particles, particles.initial_state())
     tb = TensorBoardLogger(out_dir, enabled=cfg.logging.tensorboard)
     tb.text("config", OmegaConf.to_yaml(cfg, resolve=True))
@@ -78,7 +130,7 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
     stages, global_iter, all_frames = [], 0, []
     body = particles  # target.kind=body maps the body as it starts stage 1, in every stage
     for stage in range(1, int(cfg.chain) + 1):
-        result = _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, global_iter, body)
+        result = _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, global_iter, body, resumed.get(stage))
         stages.append(result["metrics"])
         global_iter += result["metrics"]["iterations"]
         all_frames.extend(result["frames"])
@@ -98,11 +150,17 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
         "dt": stages[-1]["dt"],
         "threads": torch.get_num_threads(),
     }
+    failures = [s["failed"] for s in stages if s.get("failed")]
+    if failures:
+        metrics["failed"] = failures[0]
+        metrics["converged"] = False
     write_json(os.path.join(out_dir, "metrics.json"), metrics)
     save_state(os.path.join(out_dir, "final.npz"), particles, particles.initial_state())
     pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps)
     tb.hparams(_hparams(cfg), {k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     tb.close()
+    if failures:
+        raise RunFailedError(f"{failures[0]} (outputs in {out_dir}; rerun with overwrite=true)")
     return metrics
 
 
@@ -119,7 +177,29 @@ def _hparams(cfg) -> dict:
             "scene": cfg.scene.body.shape, "target": cfg.target.region.shape, "chain": cfg.chain}
 
 
-def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body) -> dict:
+def _failure(solver, sim, particles, cfg, stage: int, initial_loss: float) -> str:
+    """Why a stage optimized nothing, or '' if it did: every trial step non-finite, or no step ever accepted."""
+    history = solver.history
+    if not history or any(h.accepted for h in history):
+        return ""
+    rejected = sum(h.rejected_nonfinite for h in history)
+    stable = sim.stable_dt(particles, cfl=float(cfg.sim.cfl))
+    if rejected:
+        why = (f"stage {stage}: every trial of the optimizer was non-finite ({rejected} rejected in "
+               f"{len(history)} iterations) and the loss never left its start ({initial_loss:.4g}): the simulation "
+               f"blows up. ")
+        if sim.dt > stable:
+            return why + (f"sim.dt = {sim.dt:.3g} s exceeds the stable time step {stable:.3g} s (sim.cfl = "
+                          f"{float(cfg.sim.cfl):.3g} x the CFL limit, mpmtorch.cfl_dt); set sim.dt=null (the CFL step) "
+                          f"or sim.dt <= {stable:.3g}")
+        return why + (f"sim.dt = {sim.dt:.3g} s is within the stable step {stable:.3g} s; lower the optimizer's "
+                      f"step (optim.step_size / optim.lr) or the controls' reach (control.stride)")
+    return (f"stage {stage}: the optimization never left its start (loss {initial_loss:.4g}; no iteration of "
+            f"{len(history)} accepted a step, gradient norm {history[-1].grad_norm:.3g}); check the target, the loss "
+            f"weights and optim.step_size / optim.lr")
+
+
+def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body, resumed=None) -> dict:
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
     if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
@@ -134,18 +214,32 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     solver = build.make_solver(cfg.optim)
     problem = ControlProblem(sim, particles, steps, controls, loss, checkpoint_every=int(cfg.sim.checkpoint_every))
     fp = _fingerprint(cfg, stage, particles.n)
-    ckpt_path = os.path.join(out_dir, f"checkpoint_stage{stage}.pt")
-    done = False
-    if cfg.resume and os.path.exists(ckpt_path):
-        data = load_checkpoint(ckpt_path, fp)
-        load_controls_into(problem.controls, data, ckpt_path)
-        solver.load_state_dict(data["solver"])
-        done = bool(data["extra"].get("done", False))
-    pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
-                                           rest_density=float(cfg.scene.density))
+    plain = _plain(cfg)
+    ckpt_path = _checkpoint_path(out_dir, stage)
+    # The run's initial loss: of the neutral controls, before a checkpoint's are loaded (and stored in each
+    # checkpoint, so a resumed run reports the run's, not the loss at the moment of resuming).
     with torch.no_grad():
         initial_total, initial_terms, _ = problem.evaluate()
     initial_loss = float(initial_total)
+    initial_terms = {k: float(v) for k, v in initial_terms.items()}
+    done = False
+    if resumed is not None:
+        load_controls_into(problem.controls, resumed, ckpt_path)
+        try:
+            solver.load_state_dict(resumed["solver"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {ckpt_path}: its solver state does not fit optim={cfg.optim.algorithm} "
+                                  f"({type(exc).__name__}: {exc}); pass overwrite=true to start over") from None
+        extra = resumed["extra"]
+        done = bool(extra.get("done", False))
+        initial_loss = float(extra.get("initial_loss", initial_loss))
+        initial_terms = dict(extra.get("initial_loss_terms", initial_terms))
+
+    def extra(done_now: bool) -> dict:
+        return {"done": done_now, "initial_loss": initial_loss, "initial_loss_terms": initial_terms}
+
+    pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
+                                           rest_density=float(cfg.scene.density))
     gm = loss.term("grid_mass")
     progress = None
     if cfg.logging.progress and not done:
@@ -167,7 +261,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
             if rec.iteration % cfg.logging.image_every == 0:
                 tb.image("frames/final_vs_target", step, pictures_ctx.final_vs_target(final.x, particles.mass))
         tb.scalars(step, values)
-        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": False})
+        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), extra(False), config=plain)
         if progress is not None:
             progress.update(1)
             progress.set_postfix(loss=f"{rec.loss:.4g}", trials=rec.line_search_trials)
@@ -175,7 +269,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     result = None
     if not done:
         result = solver.run(problem, callback=on_iteration)
-        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": True})
+        save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), extra(True), config=plain)
     if progress is not None:
         progress.close()
     # The animation of the returned controls (the best iterate: solvers never accept an increase for Algorithm 1;
@@ -199,13 +293,16 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         "loss": float(total),
         "loss_terms": {k: float(v) for k, v in terms.items()},
         "initial_loss": initial_loss,
-        "initial_loss_terms": {k: float(v) for k, v in initial_terms.items()},
+        "initial_loss_terms": initial_terms,
         "history": [h.loss for h in solver.history],
         "stopped_nonfinite": bool(result.stopped_nonfinite) if result is not None else False,
         "rejected_nonfinite": sum(h.rejected_nonfinite for h in solver.history),
         "dt": sim.dt,
         **shape_metrics,
     }
+    failed = _failure(solver, sim, particles, cfg, stage, initial_loss)
+    if failed:
+        metrics["failed"], metrics["converged"] = failed, False
     if gm is not None:
         metrics["mass_outside_target"] = gm.mass_outside_target(r.final)
     write_json(os.path.join(out_dir, f"metrics_stage{stage}.json"), metrics)

@@ -5,15 +5,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from typing import Any, Optional
 
 import torch
 
-from ..control.checkpoint import atomic_torch_save
-from ..control.controls import Controls, FControl
+from ..control.checkpoint import CHECKSUM_KEY, atomic_torch_save, content_digest, validate_control_state
+from ..control.controls import CONTROL_MODES, Controls, FControl
 from ..physics.particles import Particles, State
-from ..shapes.pointcloud_io import save_particles
+from ..shapes.pointcloud_io import atomic_writer, save_particles
 
 # Files that mark a directory as holding a run (checkpoint_stage<k>.pt are matched by prefix).
 MARKER_FILES = ("metrics.json",)
@@ -23,14 +22,26 @@ class RunDirectoryError(ValueError):
     """The run directory already holds a run and neither resume nor overwrite was asked for."""
 
 
+def _checkpoints(out_dir: str) -> list[str]:
+    return sorted(f for f in os.listdir(out_dir) if f.startswith("checkpoint_stage") and f.endswith(".pt")) \
+        if os.path.isdir(out_dir) else []
+
+
 def guard_run_dir(out_dir: str, resume: bool, overwrite: bool) -> None:
-    """Refuse to silently overwrite an earlier run's results."""
+    """Refuse to silently overwrite an earlier run's results, and to resume a directory with nothing to resume."""
     taken = [f for f in os.listdir(out_dir) if f in MARKER_FILES or f.startswith("checkpoint_stage")] \
         if os.path.isdir(out_dir) else []
     if taken and not resume and not overwrite:
         raise RunDirectoryError(
             f"run directory {out_dir} already holds a run ({', '.join(sorted(taken))}). Pass resume=true to continue "
             f"it, overwrite=true to replace it, or choose another run_name=...")
+    if resume and not _checkpoints(out_dir):
+        what = f"it holds {', '.join(sorted(taken))} but no checkpoint_stage<k>.pt" if taken else \
+            "it holds no run"
+        raise RunDirectoryError(
+            f"resume=true: run directory {out_dir} has nothing to resume ({what}: only an mpmtorch-morph run writes "
+            f"checkpoints). Drop resume=true to start a run there" + (" with overwrite=true" if taken else "")
+            + ", or choose another run_name=...")
 
 
 def write_json(path: str, data: Any) -> None:
@@ -43,11 +54,9 @@ def write_json(path: str, data: Any) -> None:
             return [clean(x) for x in v]
         return v
 
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=directory)
-    with os.fdopen(fd, "w") as f:
+    # The temporary file is .<name>.*.tmp next to path, renamed over it (never half a file); it follows the umask.
+    with atomic_writer(path, "w") as f:
         json.dump(clean(data), f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
 
 
 def save_state(path: str, particles: Particles, state: State) -> None:
@@ -56,14 +65,17 @@ def save_state(path: str, particles: Particles, state: State) -> None:
 
 
 CONTROLS_FORMAT = "mpmtorch-controls"
-CONTROLS_VERSION = 2
+CONTROLS_VERSION = 3
+# Version 2 carried no checksum; it is still read.
+READABLE_CONTROLS_VERSIONS = (2, 3)
 
 
 def save_controls(path: str, controls, mode: Optional[str] = None) -> None:
     """Write ``controls`` (any Control, or several in a Controls) as their state_dict. ``mode`` is ignored (the F
     control carries its own); it stays for callers of the version-1 signature."""
-    atomic_torch_save({"format": CONTROLS_FORMAT, "version": CONTROLS_VERSION,
-                       "controls": Controls.of(controls).state_dict()}, path)
+    data = {"format": CONTROLS_FORMAT, "version": CONTROLS_VERSION, "controls": Controls.of(controls).state_dict()}
+    data[CHECKSUM_KEY] = content_digest(data)
+    atomic_torch_save(data, path)
 
 
 def _cast(obj, dtype):
@@ -89,15 +101,32 @@ def load_controls(path: str, dtype: Optional[torch.dtype] = None) -> Controls:
         raise ValueError(f"controls file {path} cannot be read ({type(exc).__name__}: {exc})") from None
     if not isinstance(data, dict) or "controls" not in data:
         raise ValueError(f"{path} is not an mpmtorch controls file")
-    if dtype is not None:
-        data = _cast(data, dtype)
     if data.get("format") != CONTROLS_FORMAT:
         if "mode" not in data:
             raise ValueError(f"{path} is not an mpmtorch controls file")
-        return Controls([FControl({int(k): v for k, v in data["controls"].items()}, data["mode"])])
-    if data.get("version") != CONTROLS_VERSION:
-        raise ValueError(f"controls file {path} has format version {data.get('version')}; this mpmtorch reads "
-                         f"version {CONTROLS_VERSION} and the unversioned F-control files before it")
+        # The unversioned F-control file: {"mode", "controls": {step: U}}.
+        if data["mode"] not in CONTROL_MODES:
+            raise ValueError(f"controls file {path}: field 'mode' must be one of {list(CONTROL_MODES)}, got "
+                             f"{data['mode']!r}")
+        data = {"format": CONTROLS_FORMAT, "version": CONTROLS_VERSION,
+                "controls": {"kind": "F", "mode": data["mode"], "controls": data["controls"]}}
+    elif not isinstance(data.get("version"), int) or data.get("version") not in READABLE_CONTROLS_VERSIONS:
+        raise ValueError(f"controls file {path} has format version {data.get('version')!r}; this mpmtorch reads "
+                         f"versions {READABLE_CONTROLS_VERSIONS} and the unversioned F-control files before them")
+    elif CHECKSUM_KEY in data or data["version"] >= 3:
+        try:
+            actual = content_digest(data)
+        except TypeError as exc:
+            raise ValueError(f"controls file {path}: {exc}; it is corrupt") from None
+        if data.get(CHECKSUM_KEY) != actual:
+            raise ValueError(f"controls file {path}: its content does not match its checksum (sha256): the file is "
+                             f"corrupt")
+    try:
+        validate_control_state(data["controls"])
+    except ValueError as exc:
+        raise ValueError(f"controls file {path}: {exc}") from None
+    if dtype is not None:
+        data = _cast(data, dtype)
     try:
         return Controls.from_state_dict(data["controls"])
     except (ValueError, KeyError, TypeError) as exc:

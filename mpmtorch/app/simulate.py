@@ -22,21 +22,29 @@ from . import build
 from . import pictures
 from .config import ConfigError, validate_common
 from .entry import hydra_main
+from ..shapes.pointcloud_io import atomic_writer, check_body
 from .outputs import guard_run_dir, load_controls, save_state, write_json
+from .rundir import RunDirLock, commit
 
 
 def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
+    """A forward simulation described by ``cfg`` into ``out_dir`` (owned by this process while it runs; nothing is
+    written there before every check has passed). Returns metrics."""
     validate_common(cfg)
-    os.makedirs(out_dir, exist_ok=True)
+    with RunDirLock(out_dir):
+        return _run_simulate(cfg, out_dir)
+
+
+def _run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     guard_run_dir(out_dir, False, cfg.overwrite)
     if cfg.sim.threads:
         torch.set_num_threads(int(cfg.sim.threads))
     torch.manual_seed(int(cfg.seed))
     dtype = build.DTYPES[cfg.sim.dtype]
-    with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
     grid = build.make_grid(cfg.sim)
     particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
+    if cfg.scene.body.shape == "file":
+        check_body(particles, os.path.expanduser(cfg.scene.body.path))
     steps = int(cfg.sim.steps)
     controls = None
     if cfg.controls_from and cfg.set_F is not None:
@@ -54,6 +62,10 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
         U = torch.tensor(list(cfg.set_F), dtype=dtype).reshape(1, 2, 2).expand(particles.n, 2, 2).contiguous()
         controls = FControl({0: U}, "set")
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
+    # Every check has passed: from here on the run writes.
+    commit(out_dir, cfg)
+    with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
+        f.write(OmegaConf.to_yaml(cfg, resolve=True))
     save_state(os.path.join(out_dir, "initial.npz"), particles, particles.initial_state())
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -61,8 +73,8 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
                         checkpoint_every=int(cfg.sim.checkpoint_every))
     wall = time.perf_counter() - t0
     save_state(os.path.join(out_dir, "final.npz"), particles, r.final)
-    np.savez(os.path.join(out_dir, "frames.npz"), steps=np.array(r.frame_steps),
-             x=np.stack([f.cpu().numpy() for f in r.frames]))
+    with atomic_writer(os.path.join(out_dir, "frames.npz")) as f:
+        np.savez(f, steps=np.array(r.frame_steps), x=np.stack([x.cpu().numpy() for x in r.frames]))
     region = build.make_shape(cfg.scene.body) if cfg.scene.body.shape != "file" else None
     if region is not None:
         ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,

@@ -15,6 +15,9 @@ defaults:
   - experiment: null
 
 hydra:
+  # The app writes .hydra/{config,hydra,overrides}.yaml itself, once its checks have passed (mpmtorch.app.rundir):
+  # Hydra's own copy would rewrite those of a run the app then refuses.
+  output_subdir: null
   run:
     dir: ${output_root}/${run_name}
   sweep:

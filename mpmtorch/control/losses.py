@@ -52,7 +52,12 @@ class GridMassLoss:
         empty = self.target <= EMPTY_TARGET_FRACTION * float(self.target.max())
         self.weight = torch.where(empty, torch.full_like(self.target, float(penalty)), torch.ones_like(self.target))
         self.target_empty = empty
-        self.scale = 1.0 / float(0.5 * (self.target * self.target).sum()) if normalize else 1.0
+        norm = float(0.5 * (self.target * self.target).sum())
+        if normalize and not (norm > 0 and norm < float("inf")):
+            raise ValueError(f"GridMassLoss: cannot normalize by the target's sum of squared grid masses, which is "
+                             f"{norm:.3g} (largest target node mass {float(self.target.max()):.3g}); the target is "
+                             f"empty or its masses under/overflow (a density far from 1?); pass normalize=False")
+        self.scale = 1.0 / norm if normalize else 1.0
 
     def grid_mass(self, x: torch.Tensor) -> torch.Tensor:
         g = self.grid

@@ -233,6 +233,10 @@ class Simulator(nn.Module):
             raise ValueError("Simulator: Poisson ratio nu must lie in (-1, 0.5) for every particle")
         if n and not bool((p.mass > 0).all() and (p.vol > 0).all()):
             raise ValueError("Simulator: particle masses and volumes must be positive")
+        if n and not bool((torch.isfinite(p.E) & (p.E > 0)).all()):
+            i = int(torch.nonzero(~(torch.isfinite(p.E) & (p.E > 0)))[0])
+            raise ValueError(f"Simulator: Young's modulus E must be positive and finite for every particle; particle "
+                             f"{i} has E = {float(p.E[i]):.3g}")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []
@@ -274,6 +278,9 @@ class Simulator(nn.Module):
 
     def stable_dt(self, particles: Particles, state: Optional[State] = None, cfl: float = 0.5) -> float:
         """The CFL time step of these particles on this grid (see mpmtorch.cfl_dt)."""
+        if particles.n == 0:
+            raise ValueError("Simulator.stable_dt: the particle set is empty (N = 0); a time step needs at least one "
+                             "particle's wave speed")
         rho = particles.mass / particles.vol
         return cfl_dt(particles.E.detach(), particles.nu.detach(), rho.detach(), self.grid.dx,
                       None if state is None else state.v, cfl)
@@ -344,6 +351,9 @@ class Simulator(nn.Module):
         """
         if steps < 0:
             raise ValueError(f"Simulator.rollout: steps must be >= 0, got {steps}")
+        if particles.n == 0:
+            raise ValueError("Simulator.rollout: the particle set is empty (N = 0); a rollout needs at least one "
+                             "particle")
         controls = _as_step_control(controls)
         body = self.prepare(particles)
         if state is None:

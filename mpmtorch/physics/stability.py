@@ -41,6 +41,8 @@ def cfl_dt(E: torch.Tensor, nu: torch.Tensor, density: torch.Tensor, dx: float, 
     E, nu, density: [N] or scalars (Pa, -, mass per volume); dx: grid spacing; v: [N, D] current velocities.
     """
     E, nu, density = (torch.as_tensor(t, dtype=torch.float64) for t in (E, nu, density))
+    if E.numel() == 0 or nu.numel() == 0 or density.numel() == 0:
+        raise ValueError("cfl_dt: E, nu and density are empty (N = 0 particles); a time step needs at least one")
     mu, lam = lame_parameters(E, nu)
     c = torch.sqrt((lam + 2.0 * mu) / density).max()
     vmax = 0.0 if v is None or v.numel() == 0 else float(v.detach().norm(dim=-1).max())

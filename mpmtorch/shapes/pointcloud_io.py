@@ -45,7 +45,7 @@ import torch
 
 from ..physics.particles import Particles
 
-__all__ = ["atomic_writer", "FORMAT_NAME", "FORMAT_VERSION", "LoadedParticles", "save_particles", "load_particles",
+__all__ = ["atomic_writer", "creation_mode", "check_body", "FORMAT_NAME", "FORMAT_VERSION", "LoadedParticles", "save_particles", "load_particles",
            "export_ply", "export_csv", "import_csv", "read_ply", "load_point_cloud", "float_fields"]
 
 FORMAT_KEY = "mpmtorch_format"
@@ -72,7 +72,7 @@ TEXT_DIGITS = {np.dtype(np.float32): 9, np.dtype(np.float64): 17}
 PathLike = Union[str, os.PathLike]
 # What numpy and zipfile raise on files that are not well-formed archives of plain arrays.
 _READ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError,
-                RuntimeError)
+                RuntimeError, MemoryError)
 
 
 AXES = ("x", "y", "z")
@@ -83,6 +83,22 @@ class LoadedParticles(NamedTuple):
 
     particles: Particles
     Jp: Optional[torch.Tensor]
+
+
+def creation_mode() -> int:
+    """The permission bits a plain ``open(path, "w")`` gives a new file under this process's umask (0o666 less the
+    umask). ``tempfile.mkstemp`` creates 0o600 files; the atomic writers set this mode instead, so a run's files
+    follow the umask like every other file of its directory."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: read the umask by setting it, and put it back at once
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 @contextmanager
@@ -98,6 +114,7 @@ def atomic_writer(path: PathLike, mode: str = "wb"):
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        os.fchmod(fd, creation_mode())
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -164,6 +181,52 @@ def _refuse(path: str, why: str) -> ValueError:
     return _FileRefused(f"load_particles: {path!r} is not a readable mpmtorch particle file: {why}")
 
 
+def _check_members(name: str) -> None:
+    """Read each member's .npy header (not its data) and refuse one whose header claims more data than the member
+    holds (e.g. 1e12 rows: numpy would try to allocate them) or an object (pickled) array."""
+    try:
+        with zipfile.ZipFile(name) as z:
+            for info in z.infolist():
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                with z.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                              else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = header(f)
+                    data_bytes = info.file_size - f.tell()
+                if dtype.hasobject:
+                    raise _refuse(name, f"array {key!r} is an object (pickled) array; such files are never loaded")
+                claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if claimed != data_bytes:
+                    raise _refuse(name, f"array {key!r}: its header claims shape {list(shape)} of {dtype} "
+                                        f"({claimed:.3g} bytes) but the file holds {data_bytes} bytes of it")
+    except _FileRefused:
+        raise
+    except _READ_ERRORS:
+        return  # not a zip, or a member numpy cannot parse: np.load below names the problem
+
+
+def check_body(particles: Particles, source: str) -> None:
+    """Refuse a particle set that cannot be simulated: no particles, non-finite values, non-positive masses or
+    volumes. ``source`` names the file it came from (the message names it and the field)."""
+    if particles.n == 0:
+        raise ValueError(f"{source!r}: field 'x' holds no particles (N = 0); a body needs at least one")
+    for key in ("x", "v", "F", "C", "mass", "vol", "E", "nu"):
+        t = getattr(particles, key)
+        if t is None:
+            continue
+        bad = ~torch.isfinite(t.reshape(t.shape[0], -1)).all(dim=1)
+        if bool(bad.any()):
+            p = int(torch.nonzero(bad)[0])
+            raise ValueError(f"{source!r}: field {key!r} holds non-finite values ({int(bad.sum())} particles, first "
+                             f"particle {p}: {t[p].flatten().tolist()})")
+    for key in ("mass", "vol"):
+        t = getattr(particles, key)
+        if not bool((t > 0).all()):
+            p = int(torch.nonzero(~(t > 0))[0])
+            raise ValueError(f"{source!r}: field {key!r} must be positive, particle {p} has {float(t[p]):.3g}")
+
+
 def load_particles(path: PathLike, device=None) -> LoadedParticles:
     """Read a file written by :func:`save_particles`: ``(particles, Jp)``, bit-exact, never unpickling.
 
@@ -174,6 +237,7 @@ def load_particles(path: PathLike, device=None) -> LoadedParticles:
     if not os.path.isfile(name):
         raise FileNotFoundError(f"load_particles: {name!r} does not exist (or is not a file)")
     arrays: dict[str, np.ndarray] = {}
+    _check_members(name)
     try:
         data = np.load(name, allow_pickle=False)
     except _READ_ERRORS as e:

@@ -459,8 +459,9 @@ def sample_points(shape: Shape, dx: float, ppc: float = 4, jitter: float = 0.0, 
     j0, j1 = math.floor((ymin - oy) / h - 0.5) - 1, math.ceil((ymax - oy) / h - 0.5) + 1
     nx, ny = i1 - i0 + 1, j1 - j0 + 1
     if nx * ny > MAX_LATTICE_POINTS:
-        raise ValueError(f"{op}: dx = {dx} with ppc = {ppc} needs {nx * ny:,} lattice points over the bounding box "
-                         f"of {shape.name} (limit {MAX_LATTICE_POINTS:,}); use a larger dx or a smaller shape")
+        raise ValueError(f"{op}: dx = {dx:.3g} with ppc = {ppc:.3g} needs {float(nx * ny):.3g} lattice points over the "
+                         f"bounding box of {shape.name} (limit {MAX_LATTICE_POINTS:,}); use a larger dx or a smaller "
+                         f"shape")
     gen = torch.Generator().manual_seed(int(seed))
     ii = (torch.arange(i0, i1 + 1, dtype=torch.float64) + 0.5) * h + ox  # [nx]
     rows_per_chunk = max(1, SAMPLER_CHUNK_POINTS // nx)
