@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..control.checkpoint import (CheckpointError, config_fingerprint, load_checkpoint, load_controls_into,
                                   save_checkpoint)
 from ..control.solvers import ControlProblem
+from ..ops.stencil import margins
 from ..shapes.pointcloud_io import check_body, load_particles
 from . import build
 from . import pictures
@@ -199,9 +200,27 @@ def _failure(solver, sim, particles, cfg, stage: int, initial_loss: float) -> st
             f"weights and optim.step_size / optim.lr")
 
 
+def _check_target_inside(target_x: torch.Tensor, grid, order: int, key: str) -> None:
+    """Target points must lie where the grid-mass transfer's stencil fits (the simulator clamps the body there; the
+    target is not the simulator's to clamp)."""
+    lo_m, hi_m = margins(order)
+    lo = torch.tensor([o + lo_m * grid.dx for o in grid.origin], dtype=target_x.dtype)
+    hi = torch.tensor([o + (r - hi_m) * grid.dx for o, r in zip(grid.origin, grid.res)], dtype=target_x.dtype)
+    outside = ~((target_x >= lo) & (target_x < hi)).all(dim=1)
+    if bool(outside.any()):
+        p = int(torch.nonzero(outside)[0])
+        raise ConfigError(f"config key '{key}': {int(outside.sum())} of the target's {target_x.shape[0]} points lie "
+                          f"outside the simulation domain, e.g. ({float(target_x[p, 0]):.3g}, "
+                          f"{float(target_x[p, 1]):.3g}); the grid-mass transfer needs them in [{float(lo[0]):.3g}, "
+                          f"{float(hi[0]):.3g}) on each axis. Move or shrink the target (center, size, split_gap)")
+
+
 def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body, resumed=None) -> dict:
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
+    if cfg.loss.grid_mass.weight > 0:
+        _check_target_inside(target_x, grid.refined(int(cfg.loss.grid_mass.target_refine)), int(cfg.sim.order),
+                             "target.region" if stage == 1 or not cfg.chain_targets else f"chain_targets[{stage - 2}]")
     if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
         raise ConfigError(f"config key 'loss.position': a position loss needs a one-to-one target, but target "
                           f"{target_cfg.region.shape!r} has {target_x.shape[0]} points for {particles.n} particles; "

@@ -9,7 +9,8 @@ from typing import Any, Optional
 
 import torch
 
-from ..control.checkpoint import CHECKSUM_KEY, atomic_torch_save, content_digest, validate_control_state
+from ..control.checkpoint import (CHECKSUM_KEY, atomic_torch_save, content_digest, read_error,
+                                  validate_control_state)
 from ..control.controls import CONTROL_MODES, Controls, FControl
 from ..physics.particles import Particles, State
 from ..shapes.pointcloud_io import atomic_writer, save_particles
@@ -98,7 +99,7 @@ def load_controls(path: str, dtype: Optional[torch.dtype] = None) -> Controls:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ValueError(f"controls file {path} cannot be read ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"controls file {path} cannot be read ({read_error(exc)})") from None
     if not isinstance(data, dict) or "controls" not in data:
         raise ValueError(f"{path} is not an mpmtorch controls file")
     if data.get("format") != CONTROLS_FORMAT:

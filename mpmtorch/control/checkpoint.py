@@ -114,6 +114,14 @@ def atomic_torch_save(obj: Any, path: str) -> None:
         raise
 
 
+def read_error(exc: BaseException) -> str:
+    """One line for an exception of torch.load (whose unpickling errors span several lines of advice)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    core = next((line for line in lines if line.startswith("WeightsUnpickler error")), lines[0] if lines else "")
+    core = "".join(ch for ch in core if ch.isprintable())
+    return f"{type(exc).__name__}: {core[:200]}"
+
+
 def controls_state(controls, mode: str = "add") -> dict:
     """The state_dict of ``controls``: a Control (any object with state_dict()) or, as before control kinds, a dict
     {step: U [N, 2, 2]} of F controls in ``mode``."""
@@ -379,7 +387,7 @@ def load_checkpoint(path: str, fingerprint: dict, config: Optional[dict] = None,
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling / zip error means the file is unusable
-        raise CheckpointError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc}); it is corrupt or not "
+        raise CheckpointError(f"checkpoint {path} cannot be read ({read_error(exc)}); it is corrupt or not "
                               f"an mpmtorch checkpoint. Delete it (or pass overwrite=true) to start over.") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an mpmtorch checkpoint")
