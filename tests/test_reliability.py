@@ -420,8 +420,8 @@ def _npz_claiming_rows(path, rows):
 
 
 def test_hostile_particle_files_are_named(tmp_path):
-    """Item 8: an npz header claiming 1e12 rows, a body of N = 0, a body with v = inf: one line naming the file and
-    the field, through the library and through a run (scene=file)."""
+    """Item 8: an npz header claiming 1e12 rows, a body of N = 0, a body with v = inf (and a truncated file, a body
+    outside the domain): one line naming the file and the field, through the library and through a run."""
     huge = str(tmp_path / "huge.npz")
     _npz_claiming_rows(huge, 10**12)
     for load in (load_particles, load_point_cloud):
@@ -436,7 +436,15 @@ def test_hostile_particle_files_are_named(tmp_path):
     body.v = torch.zeros(body.n, 2, dtype=body.x.dtype)
     body.v[3, 0] = float("inf")
     save_particles(fast, body)
-    for path, field in ((empty, "field 'x' holds no particles (N = 0)"), (fast, "field 'v' holds non-finite")):
+    truncated = str(tmp_path / "truncated.npz")
+    open(truncated, "wb").write(open(fast, "rb").read()[:300])
+    outside = str(tmp_path / "outside.npz")
+    body.v = None
+    body.x[0, 0] = 1.5
+    save_particles(outside, body)
+    for path, field in ((empty, "field 'x' holds no particles (N = 0)"), (fast, "field 'v' holds non-finite"),
+                        (truncated, "is not a readable mpmtorch particle file"),
+                        (outside, "'scene.body.path': 1 of the particles")):
         out = str(tmp_path / os.path.basename(path)[:-4])
         with pytest.raises(ValueError) as err:
             run_morph(_compose(TINY + ["scene=file", f"scene.body.path={path}", "target=disk"]), out)

@@ -115,10 +115,9 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
             raise FileNotFoundError(f"init_from={cfg.init_from}: no final.npz there; point it at a finished morph run")
         particles = _to_dtype(load_particles(src).particles, dtype)
         check_body(particles, src)
+        _check_inside(particles.x, grid, int(cfg.sim.order), "init_from", f"the bodies of {src}")
     else:
-        particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
-        if cfg.scene.body.shape == "file":
-            check_body(particles, os.path.expanduser(cfg.scene.body.path))
+        particles = make_body(cfg, grid, dtype)
     resumed = _load_resumable(cfg, out_dir, particles.n) if cfg.resume else {}
     # Every check has passed: from here on the run writes.
     commit(out_dir, cfg)
@@ -187,7 +186,7 @@ def _failure(solver, sim, particles, cfg, stage: int, initial_loss: float) -> st
     stable = sim.stable_dt(particles, cfl=float(cfg.sim.cfl))
     if rejected:
         why = (f"stage {stage}: every trial of the optimizer was non-finite ({rejected} rejected in "
-               f"{len(history)} iterations) and the loss never left its start ({initial_loss:.4g}): the simulation "
+               f"{len(history)} iteration(s)) and the loss never left its start ({initial_loss:.4g}): the simulation "
                f"blows up. ")
         if sim.dt > stable:
             return why + (f"sim.dt = {sim.dt:.3g} s exceeds the stable time step {stable:.3g} s (sim.cfl = "
@@ -200,27 +199,46 @@ def _failure(solver, sim, particles, cfg, stage: int, initial_loss: float) -> st
             f"weights and optim.step_size / optim.lr")
 
 
-def _check_target_inside(target_x: torch.Tensor, grid, order: int, key: str) -> None:
-    """Target points must lie where the grid-mass transfer's stencil fits (the simulator clamps the body there; the
-    target is not the simulator's to clamp)."""
+def make_body(cfg: DictConfig, grid, dtype):
+    """The scene's particles; a particle file (scene.body shape=file) is checked: N > 0, finite values, positive
+    masses, every particle inside the domain. A file that cannot be read is refused with the reader's message."""
+    from hydra.errors import InstantiationException
+
+    try:
+        particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
+    except InstantiationException as exc:
+        if isinstance(exc.__cause__, (ValueError, FileNotFoundError)):
+            raise exc.__cause__ from None
+        raise
+    if cfg.scene.body.shape == "file":
+        path = os.path.expanduser(cfg.scene.body.path)
+        check_body(particles, path)
+        _check_inside(particles.x, grid, int(cfg.sim.order), "scene.body.path", f"the particles of {path!r}")
+    return particles
+
+
+def _check_inside(x: torch.Tensor, grid, order: int, key: str, what: str, hint: str = "") -> None:
+    """Points [N, 2] must lie where the B-spline stencil fits the grid (the simulator clamps the body there as it
+    moves, but a body that starts outside or a target is not the simulator's to clamp)."""
     lo_m, hi_m = margins(order)
-    lo = torch.tensor([o + lo_m * grid.dx for o in grid.origin], dtype=target_x.dtype)
-    hi = torch.tensor([o + (r - hi_m) * grid.dx for o, r in zip(grid.origin, grid.res)], dtype=target_x.dtype)
-    outside = ~((target_x >= lo) & (target_x < hi)).all(dim=1)
+    lo = torch.tensor([o + lo_m * grid.dx for o in grid.origin], dtype=x.dtype)
+    hi = torch.tensor([o + (r - hi_m) * grid.dx for o, r in zip(grid.origin, grid.res)], dtype=x.dtype)
+    outside = ~((x >= lo) & (x < hi)).all(dim=1)
     if bool(outside.any()):
         p = int(torch.nonzero(outside)[0])
-        raise ConfigError(f"config key '{key}': {int(outside.sum())} of the target's {target_x.shape[0]} points lie "
-                          f"outside the simulation domain, e.g. ({float(target_x[p, 0]):.3g}, "
-                          f"{float(target_x[p, 1]):.3g}); the grid-mass transfer needs them in [{float(lo[0]):.3g}, "
-                          f"{float(hi[0]):.3g}) on each axis. Move or shrink the target (center, size, split_gap)")
+        raise ConfigError(f"config key '{key}': {int(outside.sum())} of {what} ({x.shape[0]}) lie outside the "
+                          f"simulation domain, e.g. ({float(x[p, 0]):.3g}, {float(x[p, 1]):.3g}); the grid transfers "
+                          f"need them in [{float(lo[0]):.3g}, {float(hi[0]):.3g}) on each axis{hint}")
 
 
 def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body, resumed=None) -> dict:
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
     if cfg.loss.grid_mass.weight > 0:
-        _check_target_inside(target_x, grid.refined(int(cfg.loss.grid_mass.target_refine)), int(cfg.sim.order),
-                             "target.region" if stage == 1 or not cfg.chain_targets else f"chain_targets[{stage - 2}]")
+        # The target is not the simulator's to clamp: its points must lie where the grid-mass transfer fits.
+        _check_inside(target_x, grid.refined(int(cfg.loss.grid_mass.target_refine)), int(cfg.sim.order),
+                      "target.region" if stage == 1 or not cfg.chain_targets else f"chain_targets[{stage - 2}]",
+                      "the target's points", "; move or shrink the target (center, size, split_gap)")
     if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
         raise ConfigError(f"config key 'loss.position': a position loss needs a one-to-one target, but target "
                           f"{target_cfg.region.shape!r} has {target_x.shape[0]} points for {particles.n} particles; "

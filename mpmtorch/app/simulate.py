@@ -22,7 +22,8 @@ from . import build
 from . import pictures
 from .config import ConfigError, validate_common
 from .entry import hydra_main
-from ..shapes.pointcloud_io import atomic_writer, check_body
+from .morph import make_body
+from ..shapes.pointcloud_io import atomic_writer
 from .outputs import guard_run_dir, load_controls, save_state, write_json
 from .rundir import RunDirLock, commit
 
@@ -42,9 +43,7 @@ def _run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     torch.manual_seed(int(cfg.seed))
     dtype = build.DTYPES[cfg.sim.dtype]
     grid = build.make_grid(cfg.sim)
-    particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
-    if cfg.scene.body.shape == "file":
-        check_body(particles, os.path.expanduser(cfg.scene.body.path))
+    particles = make_body(cfg, grid, dtype)
     steps = int(cfg.sim.steps)
     controls = None
     if cfg.controls_from and cfg.set_F is not None:
