@@ -153,8 +153,10 @@ def library_rows():
     sim = Simulator(Grid.square(16), dt=1e-3)
     tiny = torch.full((4,), 1e-300, dtype=torch.float64)
     cases = [
-        ("Simulator.rollout with E = 0", lambda: sim.rollout(_particles(10, 0.0), 1)),
+        ("Simulator.rollout with E = 0 (a stress-free body)", lambda: sim.rollout(_particles(10, 0.0), 1) and
+         "a stress-free body, as documented"),
         ("Simulator.rollout with E = -1", lambda: sim.rollout(_particles(10, -1.0), 1)),
+        ("Simulator.rollout with E = nan", lambda: sim.rollout(_particles(10, float("nan")), 1)),
         ("Simulator.rollout with N = 0", lambda: sim.rollout(_particles(0), 1)),
         ("Simulator.stable_dt with N = 0", lambda: sim.stable_dt(_particles(0))),
         ("mpmtorch.cfl_dt of empty tensors", lambda: cfl_dt(torch.zeros(0), torch.zeros(0), torch.zeros(0), 0.1)),

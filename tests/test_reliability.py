@@ -514,13 +514,14 @@ def _particles(n, E=100.0):
 
 
 def test_extreme_values_give_clear_named_errors(tmp_path):
-    """Item 12: E <= 0, density 1e-300, N = 0 (rollout, stable_dt, cfl_dt), a misspelled chain_targets key, a
+    """Item 12: E < 0 (library) and E <= 0 (app), density 1e-300, N = 0 (rollout, stable_dt, cfl_dt), a misspelled chain_targets key, a
     target outside the domain (not the out_of_domain='clamp' advice), and no 300-digit numbers."""
     sim = Simulator(Grid.square(16), dt=1e-3)
-    for E in (0.0, -1.0):
+    for E in (-1.0, float("nan"), float("-inf")):  # E = 0 is a stress-free body (the app refuses it, see below)
         with pytest.raises(ValueError) as err:
             sim.rollout(_particles(10, E), 1)
-        _one_line(err.value, "Young's modulus E must be positive")
+        _one_line(err.value, "Young's modulus E must be finite and >= 0")
+    sim.rollout(_particles(10, 0.0), 1)
     with pytest.raises(ValueError) as err:
         sim.rollout(_particles(0), 1)
     _one_line(err.value, "Simulator.rollout", "N = 0")

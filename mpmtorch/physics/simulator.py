@@ -233,10 +233,11 @@ class Simulator(nn.Module):
             raise ValueError("Simulator: Poisson ratio nu must lie in (-1, 0.5) for every particle")
         if n and not bool((p.mass > 0).all() and (p.vol > 0).all()):
             raise ValueError("Simulator: particle masses and volumes must be positive")
-        if n and not bool((torch.isfinite(p.E) & (p.E > 0)).all()):
-            i = int(torch.nonzero(~(torch.isfinite(p.E) & (p.E > 0)))[0])
-            raise ValueError(f"Simulator: Young's modulus E must be positive and finite for every particle; particle "
-                             f"{i} has E = {float(p.E[i]):.3g}")
+        # E = 0 is a stress-free body (free fall); a negative or non-finite E has no meaning.
+        if n and not bool((torch.isfinite(p.E) & (p.E >= 0)).all()):
+            i = int(torch.nonzero(~(torch.isfinite(p.E) & (p.E >= 0)))[0])
+            raise ValueError(f"Simulator: Young's modulus E must be finite and >= 0 (0: stress-free) for every "
+                             f"particle; particle {i} has E = {float(p.E[i]):.3g}")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []
