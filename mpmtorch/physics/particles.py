@@ -11,7 +11,7 @@ material [N] int64 index into the scene's material list; E [N] Young's modulus (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Mapping, Optional
 
 import torch
@@ -70,6 +70,8 @@ class State:
         return self._map(lambda t: t.clone())
 
     def to(self, *args, **kwargs) -> "State":
+        """Every tensor moved / cast as ``Tensor.to(*args, **kwargs)`` (e.g. ``state.to("cuda")``,
+        ``state.to(torch.float64)``); differentiable."""
         return self._map(lambda t: t.to(*args, **kwargs))
 
     def __repr__(self) -> str:
@@ -119,6 +121,20 @@ class Particles:
             F=self.F if self.F is not None else eye.expand(n, D, D).clone(),
             Jp=self.x.new_ones(n) if plastic else None,
         )
+
+    def to(self, device=None, dtype: Optional[torch.dtype] = None) -> "Particles":
+        """These particles on ``device`` with floating-point fields in ``dtype`` (integer fields, e.g. material,
+        keep theirs); ``p.to(torch.float64)`` and ``p.to("cuda")`` work as for a tensor. Differentiable: gradients
+        reach the original tensors."""
+        if isinstance(device, torch.dtype):
+            device, dtype = None, device
+
+        def move(t):
+            if not isinstance(t, torch.Tensor):
+                return t
+            return t.to(device=device, dtype=dtype if t.is_floating_point() else None)
+
+        return replace(self, **{f.name: move(getattr(self, f.name)) for f in fields(self)})
 
     def cat(self, other: "Particles") -> "Particles":
         """Concatenate two particle sets (several bodies or materials in one scene)."""

@@ -11,6 +11,18 @@ particle inputs (x, v, C, F, stress; the plastic state, e.g. Jp, where a used ma
 recomputed inside the backward. ``checkpoint_every=K`` keeps one state per K steps and recomputes the segment in the
 backward (O(T/K + K) memory for one extra forward).
 
+As a torch module (DESIGN.md, third user): ``sim(particles, steps)`` is ``sim.rollout(particles, steps).final`` (the
+final State); the parameters of torch-defined materials (e.g. a network in a torch-stress material) are ``sim.parameters()``;
+the scene constants (grid, dt, gravity, drag, walls, order, ...) are the module's extra state, so ``state_dict()`` /
+``load_state_dict()`` and ``copy.deepcopy`` carry them. They stay Python numbers, not tensor buffers: every one is a
+non-tensor argument of the ops, so a tensor would cost a host read per use and lose digits under ``.to(float32)``.
+The dtype and device of a rollout are those of its particles (``Particles.to``).
+
+Host reads (a GPU sync, a torch.compile graph break) in a rollout: the checks after a step (finite values where torch
+work follows the kernels, ``out_of_domain='error'``, ``min_J``) are read once per step by default, all in one read;
+``check_every=K`` reads them once per K steps and ``check_every=0`` once per rollout (a step then has none of its own)
+and, when one failed, replays that window step by step to raise the same error, naming the same step.
+
 Example::
 
     grid = mpmtorch.Grid.square(32)
@@ -31,7 +43,7 @@ from torch.utils.checkpoint import checkpoint
 
 from ..ops import reference
 from ..ops.extension import require
-from .grid import Grid, Walls
+from .grid import Grid, Wall, Walls
 from .materials import FixedCorotated, Material, lame_parameters
 from ..ops.functions import BACKENDS, StressFunction, SubstepFunction
 from .particles import Particles, State
@@ -98,6 +110,12 @@ def _kernel_lame(mu: torch.Tensor, lam: torch.Tensor, torch_groups: list) -> tup
     return torch.where(zero, torch.zeros_like(mu), mu), torch.where(zero, torch.zeros_like(lam), lam)
 
 
+def _needs_group(m: Material) -> bool:
+    """Whether the step needs the index list of a material's particles: torch stress, a hook or plastic state."""
+    return (m.kernel_id is None or bool(m.plastic_state)
+            or any(m.declares(hook) for hook in ("harden", "project", "reset")))
+
+
 def _group_plastic(plastic: dict, material: Material, idx: torch.Tensor) -> dict:
     return {name: plastic[name][idx] for name in material.plastic_state}
 
@@ -162,19 +180,51 @@ class Simulator(nn.Module):
             (it costs a reduction per step): fixed-corotated has finite energy at J = 0 and zero Kirchhoff stress as
             F -> 0, so a body driven through J = 0 (a huge control, a crash into a wall) can stay crushed with
             every value finite; this guard names the step instead.
+        check_every: when the checks above (check_finite where torch work follows the kernels, out_of_domain='error',
+            min_J) are read on the host: 1 (default) after every step, in one read; K > 1 once per K steps; 0 once
+            at the end of the rollout. A failed read replays its window step by step, so the error, its step and
+            ``last_good_state`` are those of check_every=1 (raised up to K - 1 steps later: ``on_step`` may have
+            seen them). With K != 1 a step makes no host read of its own (see :meth:`check_flags`).
+
+    As an nn.Module: ``sim(particles, steps, controls)`` returns the final State (:meth:`forward`);
+    ``sim.parameters()`` holds the parameters of nn.Module materials (e.g. the network of a torch-stress material);
+    ``state_dict()`` holds them and the scene constants (extra state), and ``load_state_dict`` restores both.
     """
 
     def __init__(self, grid: Grid, materials: Sequence[Material] = (), dt: float = 1e-4,
                  gravity: Sequence[float] = (0.0, 0.0), drag: float = 0.0, walls: Optional[Walls] = None,
                  order: int = 2, out_of_domain: str = "clamp", backend: str = "compiled", check_finite: bool = True,
-                 dt_policy: str = "warn", mass_threshold: Optional[float] = None, min_J: float = 0.0):
+                 dt_policy: str = "warn", mass_threshold: Optional[float] = None, min_J: float = 0.0,
+                 check_every: int = 1):
         super().__init__()
-        if not isinstance(grid, Grid):
-            raise TypeError(f"Simulator: grid must be a mpmtorch.Grid, got {type(grid).__name__}")
         if backend not in BACKENDS:
             raise ValueError(f"Simulator: backend must be one of {BACKENDS}, got {backend!r}")
         if backend == "compiled":
             require("Simulator")
+        if dt_policy not in ("warn", "error", "ignore"):
+            raise ValueError(f"Simulator: dt_policy must be 'warn', 'error' or 'ignore', got {dt_policy!r}")
+        if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 0:
+            raise ValueError(f"Simulator: check_every must be an int >= 0 (1: after every step, K: every K steps, "
+                             f"0: once per rollout), got {check_every!r}")
+        materials = list(materials) or [FixedCorotated()]
+        for m in materials:
+            if not isinstance(m, Material):
+                raise TypeError(f"Simulator: materials must be mpmtorch Material objects, got {type(m).__name__}")
+        self._set_scene(grid=grid, dt=dt, gravity=gravity, drag=drag,
+                        walls=walls if walls is not None else Walls.all("slip", 3), order=order,
+                        out_of_domain=out_of_domain, mass_threshold=mass_threshold, min_J=min_J)
+        self.materials = nn.ModuleList(materials)
+        self.backend = backend
+        self.check_finite = check_finite
+        self.check_every = check_every
+        self.dt_policy = dt_policy
+        self._dt_reported = False  # 'warn' reports once per simulator, not once per rollout of an optimization
+
+    def _set_scene(self, grid: Grid, dt: float, gravity: Sequence[float], drag: float, walls: Walls, order: int,
+                   out_of_domain: str, mass_threshold: Optional[float], min_J: float) -> None:
+        """Validate and set the scene constants (from __init__ and from a loaded state_dict)."""
+        if not isinstance(grid, Grid):
+            raise TypeError(f"Simulator: grid must be a mpmtorch.Grid, got {type(grid).__name__}")
         if out_of_domain not in OUT_OF_DOMAIN:
             raise ValueError(f"Simulator: out_of_domain must be one of {OUT_OF_DOMAIN}, got {out_of_domain!r}")
         if order not in (2, 3):
@@ -185,29 +235,63 @@ class Simulator(nn.Module):
             raise ValueError(f"Simulator: gravity must have 2 entries, got {gravity}")
         if drag < 0 or dt * drag >= 1:
             raise ValueError(f"Simulator: drag must satisfy 0 <= dt * drag < 1, got drag {drag} with dt {dt}")
-        if dt_policy not in ("warn", "error", "ignore"):
-            raise ValueError(f"Simulator: dt_policy must be 'warn', 'error' or 'ignore', got {dt_policy!r}")
-        materials = list(materials) or [FixedCorotated()]
-        for m in materials:
-            if not isinstance(m, Material):
-                raise TypeError(f"Simulator: materials must be mpmtorch Material objects, got {type(m).__name__}")
+        if not (min_J >= 0):
+            raise ValueError(f"Simulator: min_J must be >= 0, got {min_J}")
+        if not isinstance(walls, Walls):
+            raise TypeError(f"Simulator: walls must be a mpmtorch.Walls, got {type(walls).__name__}")
         self.grid = grid
-        self.materials = nn.ModuleList(materials)
         self.dt = float(dt)
         self.gravity = tuple(float(g) for g in gravity)
         self.drag = float(drag)
-        self.walls = walls if walls is not None else Walls.all("slip", 3)
+        self.walls = walls
         self.order = int(order)
         self.out_of_domain = out_of_domain
-        self.backend = backend
-        self.check_finite = check_finite
-        self.dt_policy = dt_policy
-        self.mass_threshold = mass_threshold
-        if not (min_J >= 0):
-            raise ValueError(f"Simulator: min_J must be >= 0, got {min_J}")
+        self.mass_threshold = None if mass_threshold is None else float(mass_threshold)
         self.min_J = float(min_J)
         self._wall_kind, self._wall_band = self.walls.kernel_args()
-        self._dt_reported = False  # 'warn' reports once per simulator, not once per rollout of an optimization
+        self._domain_cache = {}  # (dtype, device) -> (lo [2], hi [2]): the box where a stencil fits
+
+    # ------------------------------------------------------------------------------------------------ nn.Module
+
+    def forward(self, particles_or_state, steps: int, controls=None, *, particles: Optional[Particles] = None,
+                **options) -> State:
+        """The final State after ``steps`` steps: ``sim(particles, T)`` is ``sim.rollout(particles, T).final``.
+
+        particles_or_state: Particles (start from their initial state), or a State to continue from; then
+            ``particles=`` gives the per-particle constants (mass, vol, E, nu, material).
+        controls and ``options`` (start_step, checkpoint_every, keep, record_every, on_step) as in :meth:`rollout`;
+        use :meth:`rollout` for the kept states and frames. Differentiable like a rollout."""
+        if isinstance(particles_or_state, State):
+            if particles is None:
+                raise TypeError("Simulator.forward: starting from a State needs particles= (their per-particle "
+                                "constants: mass, vol, E, nu, material)")
+            return self.rollout(particles, steps, controls, state=particles_or_state, **options).final
+        if not isinstance(particles_or_state, Particles):
+            raise TypeError(f"Simulator.forward: the first argument must be mpmtorch Particles or a State, got "
+                            f"{type(particles_or_state).__name__}")
+        if particles is not None:
+            raise TypeError("Simulator.forward: particles= is only for a start from a State")
+        return self.rollout(particles_or_state, steps, controls, **options).final
+
+    def get_extra_state(self) -> dict:
+        """The scene constants, in plain numbers and strings (a state_dict stays loadable with weights_only=True)."""
+        walls = (self.walls.left, self.walls.right, self.walls.bottom, self.walls.top)
+        return {"grid": {"res": list(self.grid.res), "dx": self.grid.dx, "origin": list(self.grid.origin)},
+                "dt": self.dt, "gravity": list(self.gravity), "drag": self.drag,
+                "walls": [[w.kind, int(w.band)] for w in walls], "order": self.order,
+                "out_of_domain": self.out_of_domain, "mass_threshold": self.mass_threshold, "min_J": self.min_J}
+
+    def set_extra_state(self, state: dict) -> None:
+        try:
+            g = state["grid"]
+            grid = Grid(res=tuple(g["res"]), dx=g["dx"], origin=tuple(g["origin"]))
+            walls = Walls(*(Wall(kind, band) for kind, band in state["walls"]))
+            scene = {k: state[k] for k in ("dt", "gravity", "drag", "order", "out_of_domain", "mass_threshold",
+                                           "min_J")}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"Simulator.load_state_dict: the saved scene constants are not a Simulator's "
+                             f"({exc})") from exc
+        self._set_scene(grid=grid, walls=walls, **scene)
 
     # ------------------------------------------------------------------------------------------------ set-up
 
@@ -226,20 +310,43 @@ class Simulator(nn.Module):
         if p.material.shape != (n,):
             raise ValueError(f"Simulator: particles.material must be [{n}]")
         mat = p.material.to(torch.int64)
-        if n and (int(mat.min()) < 0 or int(mat.max()) >= len(self.materials)):
-            raise ValueError(f"Simulator: particles.material holds ids outside [0, {len(self.materials)}) — one "
-                             f"per entry of the materials list")
-        if n and not bool(((p.nu > -1) & (p.nu < 0.5)).all()):
-            raise ValueError("Simulator: Poisson ratio nu must lie in (-1, 0.5) for every particle")
-        if n and not bool((p.mass > 0).all() and (p.vol > 0).all()):
-            raise ValueError("Simulator: particle masses and volumes must be positive")
+        n_materials = len(self.materials)
+        counts = [0] * n_materials
+        threshold = self.mass_threshold
+        if n:
+            # Every check of the particle set in one host read: ids, nu, masses and volumes, the mean mass (the
+            # default mass threshold) and the particle count of each material.
+            per_material = (mat[:, None] == torch.arange(n_materials, device=mat.device)).sum(0)
+            summary = torch.cat([torch.stack([mat.min(), mat.max()]).to(torch.float64),
+                                 torch.stack([((p.nu > -1) & (p.nu < 0.5)).all(), (p.mass > 0).all(),
+                                              (p.vol > 0).all()]).to(torch.float64),
+                                 p.mass.detach().mean().to(torch.float64).reshape(1),
+                                 per_material.to(torch.float64)]).tolist()
+            mat_min, mat_max, nu_ok, mass_ok, vol_ok, mean_mass = summary[:6]
+            counts = [int(c) for c in summary[6:]]
+            if mat_min < 0 or mat_max >= n_materials:
+                raise ValueError(f"Simulator: particles.material holds ids outside [0, {n_materials}) — one "
+                                 f"per entry of the materials list")
+            if not nu_ok:
+                raise ValueError("Simulator: Poisson ratio nu must lie in (-1, 0.5) for every particle")
+            if not (mass_ok and vol_ok):
+                raise ValueError("Simulator: particle masses and volumes must be positive")
+            if threshold is None:
+                threshold = DEFAULT_MASS_THRESHOLD_RATIO * mean_mass
+        elif threshold is None:
+            threshold = DEFAULT_MASS_THRESHOLD_RATIO
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []
         for k, m in enumerate(self.materials):
-            idx = torch.nonzero(mat == k).flatten()
-            if idx.numel() == 0:
+            if counts[k] == 0:
                 continue
+            if not _needs_group(m):
+                # A compiled material with no hook needs no index list (no nonzero: its size is a host read).
+                if m.kernel_id:
+                    kernel = kernel.masked_fill(mat == k, m.kernel_id)
+                continue
+            idx = torch.nonzero(mat == k).flatten()
             groups.append((m, idx))
             if m.kernel_id is not None:
                 kernel[idx] = m.kernel_id
@@ -249,9 +356,6 @@ class Simulator(nn.Module):
             for name in m.plastic_state:
                 plastic_state.setdefault(name, m)
         mu_k, lam_k = _kernel_lame(mu, lam, torch_groups)
-        threshold = self.mass_threshold
-        if threshold is None:
-            threshold = DEFAULT_MASS_THRESHOLD_RATIO * (float(p.mass.detach().mean()) if n else 1.0)
         body = Body(mass=p.mass.contiguous(), vol=p.vol.contiguous(), mu=mu_k.contiguous(), lam=lam_k.contiguous(),
                     kernel_material=kernel, torch_groups=torch_groups,
                     harden_groups=[g for g in groups if g[0].declares("harden")],
@@ -362,6 +466,7 @@ class Simulator(nn.Module):
             check_dt(self.dt, limit, self.dt_policy)
         keep = set(int(k) for k in keep)
         out = Rollout(final=state)
+        checks = None if self.check_every == 1 else _PendingChecks(self.check_every, start_step, state, body)
         t, end = start_step, start_step + steps
         if record_every:
             out.frames.append(state.x.detach().clone())
@@ -375,9 +480,12 @@ class Simulator(nn.Module):
                 if t < k < seg_end:
                     seg_end = k
             if seg_end - t > 1:
-                state, body = self._checkpointed_segment(state, body, controls, t, seg_end)
+                state, body = self._checkpointed_segment(state, body, controls, t, seg_end, checks)
             else:
-                state, body = self._checked_step(state, body, controls, t)
+                state, body = self._checked_step(state, body, controls, t, checks)
+            if checks is not None and checks.due(seg_end):
+                self._read_checks(checks, controls, seg_end)
+                checks.restart(seg_end, state, body)
             if on_step is not None or record_every:
                 for s in range(t + 1, seg_end + 1):
                     if record_every and (s % record_every == 0 or s == end):
@@ -386,12 +494,17 @@ class Simulator(nn.Module):
                 if on_step is not None:
                     on_step(seg_end, state)
             t = seg_end
+        if checks is not None:
+            checks.open = False
+            if checks.window[0] < end:
+                self._read_checks(checks, controls, end)
         if end in keep:
             out.states[end] = state
         out.final = state
         return out
 
-    def _checked_step(self, state: State, body: Body, controls, t: int) -> tuple[State, Body]:
+    def _checked_step(self, state: State, body: Body, controls, t: int,
+                      checks: Optional["_PendingChecks"] = None) -> tuple[State, Body]:
         acted, body = (state, body) if controls is None else controls.act(t, state, body)
         try:
             new = self.step(acted, body)
@@ -408,36 +521,94 @@ class Simulator(nn.Module):
             if "neo-Hookean" in msg:
                 raise SimulationError(f"step {t}: {msg}", t, "F", state.detach()) from exc
             raise
+        flags = self.check_flags(new, body)
+        if flags is not None:
+            if checks is None:
+                if bool(flags.any()):  # the one host read of a step's checks
+                    self._raise_check(new, body, t, state)
+            else:
+                checks.add(flags)
+        return new, body
+
+    # ------------------------------------------------------------------------------------------------ checks
+
+    def _check_names(self, body: Body) -> tuple[str, ...]:
+        names = ()
         if self.check_finite and (self.backend == "reference" or body.torch_side):
             # The compiled substep checks its own outputs; what runs after it in torch (torch stress, plastic
             # projection, the fluid's F reset) and the reference path are checked here. v first: x' = x + dt v'.
-            for name in ("v", "C", "F", "x"):
-                if not bool(torch.isfinite(getattr(new, name)).all()):
-                    raise NonFiniteError(f"step {t}: non-finite {name} after the step; lower dt or check the "
-                                         f"stress / controls", t, name, state.detach())
+            names = ("v", "C", "F", "x")
         if self.out_of_domain == "error":
-            # Checked after every step, so the error names the step that moved a particle out and
-            # last_good_state is that step's (inside) input.
-            self._check_inside(new, t, state)
+            names += ("inside",)
         if self.min_J > 0:
-            F = new.F.detach()
-            J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
-            crushed = J.abs() < self.min_J
-            if bool(crushed.any()):
-                p = int(torch.nonzero(crushed)[0])
-                raise NonFiniteError(f"step {t}: particle {p} was crushed to J = det F = {float(J[p]):.3g} "
-                                     f"(|J| < min_J = {self.min_J}); fixed-corotated has finite energy at J = 0 and "
-                                     f"does not push back, so such a body stays collapsed. Use smaller controls, "
-                                     f"a smaller dt, or neo-Hookean", t, "F", state.detach())
-        return new, body
+            names += ("J",)
+        return names
 
-    def _checkpointed_segment(self, state: State, body: Body, controls, t0: int, t1: int) -> tuple[State, Body]:
+    def check_flags(self, state: State, body: Body) -> Optional[torch.Tensor]:
+        """The checks this simulator makes after a step, as a [k] bool tensor (True: that check failed), without
+        reading it on the host; None where none applies. In order: non-finite v, C, F, x (where torch work follows
+        the kernels or backend='reference', with check_finite), a particle outside the grid (out_of_domain='error'),
+        |det F| < min_J (min_J > 0). For a loop of one's own (e.g. a compiled step): read it when one wishes."""
+        names = self._check_names(body)
+        if not names:
+            return None
+        bad = []
+        for name in names:
+            if name == "inside":
+                x = state.x.detach()
+                lo, hi = self._domain(x)
+                bad.append(~((x >= lo) & (x < hi)).all())
+            elif name == "J":
+                F = state.F.detach()
+                J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+                bad.append((J.abs() < self.min_J).any())
+            else:
+                bad.append(~torch.isfinite(getattr(state, name).detach()).all())
+        return torch.stack(bad)
+
+    def _raise_check(self, new: State, body: Body, t: int, state: State) -> None:
+        """Raise the error of the first failed check of step t (``new`` its output, ``state`` its input)."""
+        for name in self._check_names(body):
+            if name == "inside":
+                # Checked after every step, so the error names the step that moved a particle out and
+                # last_good_state is that step's (inside) input.
+                self._check_inside(new, t, state)
+            elif name == "J":
+                F = new.F.detach()
+                J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+                crushed = J.abs() < self.min_J
+                if bool(crushed.any()):
+                    p = int(torch.nonzero(crushed)[0])
+                    raise NonFiniteError(f"step {t}: particle {p} was crushed to J = det F = {float(J[p]):.3g} "
+                                         f"(|J| < min_J = {self.min_J}); fixed-corotated has finite energy at J = 0 "
+                                         f"and does not push back, so such a body stays collapsed. Use smaller "
+                                         f"controls, a smaller dt, or neo-Hookean", t, "F", state.detach())
+            elif not bool(torch.isfinite(getattr(new, name)).all()):
+                raise NonFiniteError(f"step {t}: non-finite {name} after the step; lower dt or check the "
+                                     f"stress / controls", t, name, state.detach())
+
+    def _read_checks(self, checks: "_PendingChecks", controls, t: int) -> None:
+        """Read the checks pending since the window's start (one host read); if one failed, replay the window step
+        by step (no autograd) so the error names the step and carries its input state, as with check_every=1."""
+        failed = checks.flags is not None and bool(checks.flags)
+        t0, state, body = checks.window
+        if failed:
+            with torch.no_grad():
+                s, b = state.detach(), body
+                for u in range(t0, t):
+                    s, b = self._checked_step(s, b, controls, u)
+            raise SimulationError(f"steps {t0}..{t - 1}: a check failed (check_every={checks.every}) but not when "
+                                  f"the steps were replayed (CUDA float atomics are not bit-reproducible); rerun "
+                                  f"with check_every=1", t0, "x", state.detach())
+
+    def _checkpointed_segment(self, state: State, body: Body, controls, t0: int, t1: int,
+                              checks: Optional[_PendingChecks] = None) -> tuple[State, Body]:
         names = list(state.plastic)
 
         def run(x, v, C, F, *plastic):
             s, b = State(x, v, C, F, plastic=dict(zip(names, plastic))), body
             for t in range(t0, t1):
-                s, b = self._checked_step(s, b, controls, t)
+                s, b = self._checked_step(s, b, controls, t, checks)
             return (s.x, s.v, s.C, s.F) + tuple(s.plastic[k] for k in names), b
 
         tensors = (state.x, state.v, state.C, state.F) + tuple(state.plastic[k] for k in names)
@@ -445,14 +616,45 @@ class Simulator(nn.Module):
         outs, body_out = checkpoint(run, *tensors, use_reentrant=False)
         return State(*outs[:4], plastic=dict(zip(names, outs[4:]))), body_out
 
+    def _domain(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo [2], hi [2]) in x's dtype and device: a particle is inside iff lo <= x < hi on every axis."""
+        key = (x.dtype, x.device)
+        if key not in self._domain_cache:
+            lo_m, hi_m = margins(self.order)
+            lo = torch.tensor([o + lo_m * self.grid.dx for o in self.grid.origin], dtype=x.dtype, device=x.device)
+            hi = torch.tensor([o + (r - hi_m) * self.grid.dx for o, r in zip(self.grid.origin, self.grid.res)],
+                              dtype=x.dtype, device=x.device)
+            self._domain_cache[key] = (lo, hi)
+        return self._domain_cache[key]
+
     def _check_inside(self, state: State, step: int, last_good: State) -> None:
-        lo_m, hi_m = margins(self.order)
         x = state.x.detach()
-        lo = torch.tensor([o + lo_m * self.grid.dx for o in self.grid.origin], dtype=x.dtype, device=x.device)
-        hi = torch.tensor([o + (r - hi_m) * self.grid.dx for o, r in zip(self.grid.origin, self.grid.res)],
-                          dtype=x.dtype, device=x.device)
+        lo, hi = self._domain(x)
         bad = ~((x >= lo) & (x < hi)).all(dim=1)
         if bool(bad.any()):
             p = int(torch.nonzero(bad)[0])
             raise OutOfDomainError(f"step {step}: particle {p} left the grid in this step, to x = "
                                    f"{tuple(x[p].tolist())} (out_of_domain='error')", step, "x", last_good.detach())
+
+
+class _PendingChecks:
+    """A rollout's check flags not yet read on the host (check_every != 1), and the window they cover: the step,
+    state and body where it starts (a replay needs them)."""
+
+    def __init__(self, every: int, t0: int, state: State, body: Body):
+        self.every = every
+        self.flags: Optional[torch.Tensor] = None  # 0-d bool: some check failed in the window
+        self.window = (t0, state, body)
+        self.open = True  # closed at the end of the rollout: a checkpoint's recompute in the backward adds nothing
+
+    def add(self, flags: torch.Tensor) -> None:
+        if not self.open:
+            return
+        bad = flags.any()
+        self.flags = bad if self.flags is None else self.flags | bad
+
+    def due(self, t: int) -> bool:
+        return self.every > 0 and t - self.window[0] >= self.every
+
+    def restart(self, t: int, state: State, body: Body) -> None:
+        self.flags, self.window = None, (t, state, body)
