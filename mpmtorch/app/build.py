@@ -29,6 +29,20 @@ SHAPE_APP_KEYS = ("shape", "split_gap")
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
+def make_device(name: str, backend: str = "compiled") -> torch.device:
+    """The torch device of ``sim.device`` (cpu | cuda); cuda is refused with the reason where it cannot run."""
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"sim.device must be one of ['cpu', 'cuda'], got {name!r}")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"sim.device=cuda: no CUDA device is available to this torch ({torch.__version__}, "
+                             f"CUDA build {torch.version.cuda}); use sim.device=cpu")
+        if backend == "compiled" and not torch._C._dispatch_has_kernel_for_dispatch_key("mpmtorch::substep", "CUDA"):
+            raise ValueError("sim.device=cuda: mpmtorch was built without CUDA kernels; rebuild it with CUDA, or use "
+                             "sim.backend=reference or sim.device=cpu")
+    return torch.device(name)
+
+
 def make_grid(sim_cfg) -> Grid:
     return Grid.square(int(sim_cfg.n_cells))
 
@@ -123,10 +137,10 @@ def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
     if body is not None and getattr(target_cfg, "kind", "region") == "body":
         scale, offset = float(target_cfg.scale), [float(v) for v in target_cfg.offset]
         c = torch.tensor([float(v) for v in target_cfg.region.center], dtype=dtype)
-        x = c + scale * (body.x.detach().to(dtype) - c) + torch.tensor(offset, dtype=dtype)
+        x = c + scale * (body.x.detach().to("cpu", dtype) - c) + torch.tensor(offset, dtype=dtype)
         # Each point carries its particle's mass over the density (make_loss multiplies the density back): the
         # mapped body weighs what the body weighs.
-        return x, body.vol.detach().to(dtype).clone(), target_region(target_cfg)
+        return x, body.vol.detach().to("cpu", dtype).clone(), target_region(target_cfg)
     region = target_region(target_cfg)
     x = shp.sample_points(region, grid.dx, ppc=target_cfg.ppc, seed=seed, dtype=dtype)
     if x.shape[0] == 0:

@@ -29,6 +29,7 @@ TARGET_KINDS = ("region", "body")
 WALLS = ("none", "slip", "sticky")
 BACKENDS = ("compiled", "reference")
 DTYPES = ("float32", "float64")
+DEVICES = ("cpu", "cuda")
 OUT_OF_DOMAIN = ("clamp", "error")
 NONFINITE = ("skip", "stop")
 
@@ -203,6 +204,7 @@ class SimConfig:
     order: int = 2
     backend: str = "compiled"
     dtype: str = "float64"
+    device: str = "cpu"  # cpu | cuda (refused, with the reason, on a machine without a CUDA device)
     out_of_domain: str = "clamp"
     checkpoint_every: int = 0
     threads: Optional[int] = None
@@ -434,6 +436,7 @@ def validate_common(cfg) -> None:
     _check(sim.order in (2, 3), "sim.order", f"must be 2 or 3, got {sim.order}")
     _check(sim.backend in BACKENDS, "sim.backend", f"must be one of {list(BACKENDS)}, got {sim.backend!r}")
     _check(sim.dtype in DTYPES, "sim.dtype", f"must be one of {list(DTYPES)}, got {sim.dtype!r}")
+    _check(sim.device in DEVICES, "sim.device", f"must be one of {list(DEVICES)}, got {sim.device!r}")
     _check(sim.out_of_domain in OUT_OF_DOMAIN, "sim.out_of_domain", f"must be one of {list(OUT_OF_DOMAIN)}")
     _check(sim.checkpoint_every >= 0, "sim.checkpoint_every", "must be >= 0")
     _check(sim.threads is None or sim.threads >= 1, "sim.threads", "must be >= 1 or null")

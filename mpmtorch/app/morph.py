@@ -64,13 +64,14 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
     with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
         f.write(OmegaConf.to_yaml(cfg, resolve=True))
     grid = build.make_grid(cfg.sim)
+    device = build.make_device(cfg.sim.device, cfg.sim.backend)
     if cfg.init_from:
         src = os.path.join(os.path.expanduser(cfg.init_from), "final.npz")
         if not os.path.exists(src):
             raise FileNotFoundError(f"init_from={cfg.init_from}: no final.npz there; point it at a finished morph run")
-        particles = _to_dtype(load_particles(src).particles, dtype)
+        particles = _to_dtype(load_particles(src).particles, dtype).to(device)
     else:
-        particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
+        particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed)).to(device)
     save_state(os.path.join(out_dir, "initial.npz"), particles, particles.initial_state())
     tb = TensorBoardLogger(out_dir, enabled=cfg.logging.tensorboard)
     tb.text("config", OmegaConf.to_yaml(cfg, resolve=True))
@@ -122,6 +123,7 @@ def _hparams(cfg) -> dict:
 def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, body) -> dict:
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body)
+    target_x, target_mass = target_x.to(particles.x.device), target_mass.to(particles.x.device)
     if cfg.loss.position.weight > 0 and target_x.shape != particles.x.shape:
         raise ConfigError(f"config key 'loss.position': a position loss needs a one-to-one target, but target "
                           f"{target_cfg.region.shape!r} has {target_x.shape[0]} points for {particles.n} particles; "

@@ -36,7 +36,8 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     with open(os.path.join(out_dir, "config_resolved.yaml"), "w") as f:
         f.write(OmegaConf.to_yaml(cfg, resolve=True))
     grid = build.make_grid(cfg.sim)
-    particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed))
+    particles = build.make_particles(cfg.scene, cfg.material, grid, dtype, int(cfg.seed)).to(
+        build.make_device(cfg.sim.device, cfg.sim.backend))
     steps = int(cfg.sim.steps)
     controls = None
     if cfg.controls_from and cfg.set_F is not None:
@@ -51,7 +52,8 @@ def run_simulate(cfg: DictConfig, out_dir: str) -> dict:
     elif cfg.set_F is not None:
         if len(cfg.set_F) != 4:
             raise ConfigError(f"config key 'set_F': needs 4 entries [F00, F01, F10, F11], got {list(cfg.set_F)}")
-        U = torch.tensor(list(cfg.set_F), dtype=dtype).reshape(1, 2, 2).expand(particles.n, 2, 2).contiguous()
+        U = torch.tensor(list(cfg.set_F), dtype=dtype, device=particles.x.device).reshape(1, 2, 2)
+        U = U.expand(particles.n, 2, 2).contiguous()
         controls = FControl({0: U}, "set")
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
     save_state(os.path.join(out_dir, "initial.npz"), particles, particles.initial_state())

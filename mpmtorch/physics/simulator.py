@@ -479,10 +479,16 @@ class Simulator(nn.Module):
             for k in sorted(keep):
                 if t < k < seg_end:
                     seg_end = k
-            if seg_end - t > 1:
-                state, body = self._checkpointed_segment(state, body, controls, t, seg_end, checks)
-            else:
-                state, body = self._checked_step(state, body, controls, t, checks)
+            try:
+                if seg_end - t > 1:
+                    state, body = self._checkpointed_segment(state, body, controls, t, seg_end, checks)
+                else:
+                    state, body = self._checked_step(state, body, controls, t, checks)
+            except SimulationError as exc:
+                # A step that fails on a state an unread check would have refused: the earlier error is the one.
+                if checks is not None and checks.window[0] < exc.step:
+                    self._replay(checks, controls, exc.step + 1)
+                raise
             if checks is not None and checks.due(seg_end):
                 self._read_checks(checks, controls, seg_end)
                 checks.restart(seg_end, state, body)
@@ -590,16 +596,21 @@ class Simulator(nn.Module):
     def _read_checks(self, checks: "_PendingChecks", controls, t: int) -> None:
         """Read the checks pending since the window's start (one host read); if one failed, replay the window step
         by step (no autograd) so the error names the step and carries its input state, as with check_every=1."""
-        failed = checks.flags is not None and bool(checks.flags)
-        t0, state, body = checks.window
-        if failed:
-            with torch.no_grad():
-                s, b = state.detach(), body
-                for u in range(t0, t):
-                    s, b = self._checked_step(s, b, controls, u)
+        if checks.flags is not None and bool(checks.flags):
+            self._replay(checks, controls, t)
+            t0, state, _ = checks.window
             raise SimulationError(f"steps {t0}..{t - 1}: a check failed (check_every={checks.every}) but not when "
                                   f"the steps were replayed (CUDA float atomics are not bit-reproducible); rerun "
                                   f"with check_every=1", t0, "x", state.detach())
+
+    def _replay(self, checks: "_PendingChecks", controls, t: int) -> None:
+        """Run the steps from the window's start to t with every check read after its step (no autograd): raises
+        the error check_every=1 raises, if it recurs."""
+        t0, state, body = checks.window
+        with torch.no_grad():
+            s, b = state.detach(), body
+            for u in range(t0, t):
+                s, b = self._checked_step(s, b, controls, u)
 
     def _checkpointed_segment(self, state: State, body: Body, controls, t0: int, t1: int,
                               checks: Optional[_PendingChecks] = None) -> tuple[State, Body]:
