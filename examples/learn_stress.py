@@ -167,14 +167,14 @@ def run(n_cells: int = 16, steps: int = 80, every: int = 4, iterations: int = 15
 
 def main(argv: Optional[Sequence[str]] = None) -> dict:
     ap = argparse.ArgumentParser(description="Learn an MLP stress from mpmtorch trajectories of a neo-Hookean disk.")
-    ap.add_argument("--fast", action="store_true", help="a short run (2 trajectories of 48 steps, 20 iterations)")
+    ap.add_argument("--fast", action="store_true", help="a short run (2 trajectories of 48 steps, 25 iterations)")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    kw = dict(steps=48, iterations=20, n_train=2) if args.fast else {}
+    kw = dict(steps=48, iterations=25, lr=1.5e-2, n_train=2) if args.fast else {}
     if args.iterations is not None:
         kw["iterations"] = args.iterations
     result, _, _ = run(quiet=args.json, **kw)
