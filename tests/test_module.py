@@ -278,8 +278,9 @@ def _prepared(backend: str):
 @pytest.mark.parametrize("backend", ["reference", "compiled"])
 def test_a_step_compiles_fullgraph(backend):
     """fullgraph=True needs a step with no host read and ops dynamo can trace. Skipped, with the reason, while the
-    op layer has either (main today: the reference twin checks on the host; the compiled path's autograd.Function
-    enters the private torch._C._AutoDispatchBelowAutograd); enable for good after core-ops."""
+    op layer has either: the reference twin checks inside / neo-Hookean J on the host; before core-ops the compiled
+    path's autograd.Function entered the private torch._C._AutoDispatchBelowAutograd (with core-ops' one autograd
+    registration per op the compiled variant passes: checked on a trial merge)."""
     import torch._dynamo
 
     sim, b, s = _prepared(backend)

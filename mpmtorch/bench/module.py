@@ -7,9 +7,9 @@ A host read is a value a step brings from a tensor into Python (``Tensor.__bool_
 Rows (``python -m mpmtorch.bench.module --json``: one JSON object per row, otherwise a table):
   name="host_reads"   backend, check_every, reads_per_step: the host reads one step adds to a rollout (the reads
                       of a 2T-step rollout minus those of a T-step one, / T), and where: "file:line" -> count per step
-  name="compile_step" the reference-backend step of the step benchmark's disk (mpmtorch.bench.scenes), eager vs
-                      ``torch.compile`` (inductor; the step breaks into several graphs while the op layer reads on the
-                      host): compile_s (the first call), eager_ms / compiled_ms per step, forward (no_grad) and
+  name="compile_step" a step of the step benchmark's disk (mpmtorch.bench.scenes) with the reference backend (or
+                      ``--sim-backends compiled``), eager vs ``torch.compile`` (inductor; the reference step breaks into
+                      several graphs while the op layer reads on the host): compile_s (the first call), eager_ms / compiled_ms per step, forward (no_grad) and
                       forward + backward, speedup = eager / compiled, graphs and graph_breaks (torch._dynamo.explain),
                       break_at: the source lines where the graph breaks, fullgraph: whether ``fullgraph=True``
                       traces, and if not, why (its first line)
@@ -119,12 +119,12 @@ def _time_steps(step, state: State, steps: int, grad: bool, repeats: int) -> flo
 
 
 def compile_rows(n_cells: int = 32, steps: int = 50, repeats: int = 3, dtype: torch.dtype = torch.float32,
-                 backend: str = "inductor") -> list[dict]:
-    """Eager vs torch.compile(backend) of the reference-backend step (check_every=0: no host read of the simulator
-    layer's own in the step); see the module docstring."""
+                 backend: str = "inductor", sim_backend: str = "reference") -> list[dict]:
+    """Eager vs torch.compile(backend) of a step of the ``sim_backend`` simulator (check_every=0: no host read of
+    the simulator layer's own in the step); see the module docstring."""
     import torch._dynamo
 
-    sim, particles = _scene(n_cells, dtype, "reference", 0)
+    sim, particles = _scene(n_cells, dtype, sim_backend, 0)
     body, state = sim.prepare(particles), sim.initial_state(particles)
     eager = step_function(sim, body)
     torch._dynamo.reset()
@@ -142,7 +142,7 @@ def compile_rows(n_cells: int = 32, steps: int = 50, repeats: int = 3, dtype: to
     x = state.x.detach().clone().requires_grad_()
     compiled(x, state.v, state.C, state.F)[0].sum().backward()
     compile_s = time.perf_counter() - t0
-    row = {"name": "compile_step", "backend": "reference", "compile_backend": backend, "grid": n_cells,
+    row = {"name": "compile_step", "backend": sim_backend, "compile_backend": backend, "grid": n_cells,
            "n_particles": particles.n, "dtype": str(dtype).replace("torch.", ""), "threads": torch.get_num_threads(),
            "steps": steps, "compile_s": compile_s, "graphs": explained.graph_count,
            "graph_breaks": explained.graph_break_count,
@@ -174,7 +174,7 @@ def format_table(rows: list[dict]) -> str:
             lines.append(f"host reads / step  {r['backend']:<9} check_every={r['check_every']}: "
                          f"{r['reads_per_step']:g}  ({where})")
         else:
-            lines.append(f"compile step  reference grid {r['grid']} ({r['n_particles']} particles, {r['dtype']}, "
+            lines.append(f"compile step  {r['backend']} grid {r['grid']} ({r['n_particles']} particles, {r['dtype']}, "
                          f"{r['threads']} thr): compile {r['compile_s']:.1f} s, {r['graphs']} graphs / "
                          f"{r['graph_breaks']} breaks (at {', '.join(r['break_at'])}), fullgraph {r['fullgraph']}")
             for key in ("forward", "forward_backward"):
@@ -191,6 +191,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--compile-backend", default="inductor")
+    ap.add_argument("--sim-backends", nargs="+", default=["reference"], choices=["compiled", "reference"],
+                    help="the simulator backends whose step is compiled")
     ap.add_argument("--no-compile", action="store_true", help="only the host-read rows")
     ap.add_argument("--json", action="store_true", help="one JSON object per row")
     args = ap.parse_args(argv)
@@ -199,7 +201,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
     rows = host_read_rows()
     if not args.no_compile:
-        rows += compile_rows(args.grid, args.steps, args.repeats, dtype, args.compile_backend)
+        for sim_backend in args.sim_backends:
+            rows += compile_rows(args.grid, args.steps, args.repeats, dtype, args.compile_backend, sim_backend)
     if args.json:
         for r in rows:
             print(json.dumps(r))

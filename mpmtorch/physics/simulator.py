@@ -14,8 +14,9 @@ backward (O(T/K + K) memory for one extra forward).
 As a torch module (DESIGN.md, third user): ``sim(particles, steps)`` is ``sim.rollout(particles, steps).final`` (the
 final State); the parameters of torch-defined materials (e.g. a network in a torch-stress material) are
 ``sim.parameters()``; the scene constants (grid, dt, gravity, drag, walls, order, ...) are the module's extra state,
-so ``state_dict()`` / ``load_state_dict()`` and ``copy.deepcopy`` carry them. They stay Python numbers, not tensor buffers: every one is a
-non-tensor argument of the ops, so a tensor would cost a host read per use and lose digits under ``.to(float32)``.
+so ``state_dict()`` / ``load_state_dict()`` and ``copy.deepcopy`` carry them. They stay Python numbers, not tensor
+buffers: every one is a non-tensor argument of the ops, so a tensor would cost a host read per use and lose digits
+under ``.to(float32)``.
 The dtype and device of a rollout are those of its particles (``Particles.to``).
 
 Host reads (a GPU sync, a torch.compile graph break) in a rollout: the checks after a step (finite values where torch
