@@ -26,7 +26,6 @@ from typing import Optional, Sequence
 import torch
 from torch import nn
 
-import mpmtorch
 from mpmtorch import Grid, NeoHookean, Particles, Simulator, TorchStress
 
 E_TRUE, NU_TRUE = 1e3, 0.3

@@ -6,13 +6,11 @@ from __future__ import annotations
 import copy
 import io
 import math
-from pathlib import Path
 
 import pytest
 import torch
 from torch import nn
 
-import mpmtorch
 from mpmtorch import (ControlSchedule, FixedCorotated, Grid, NonFiniteError, OutOfDomainError, Particles, Simulator,
                       State, TorchStress, Walls)
 from mpmtorch.bench.module import HostReads, compile_rows, format_table, host_read_rows, host_reads_per_step, \
