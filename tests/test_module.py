@@ -330,12 +330,29 @@ def test_a_compiled_step_matches_eager():
 # ------------------------------------------------------------------------------------------------ app
 
 
-def test_app_device_option():
-    from mpmtorch.app.build import make_device
+def test_app_device_option(tmp_path):
+    """sim.device=cpu|cuda in the Hydra apps: a bad value fails the config check, cuda without a CUDA device is
+    refused with the reason before any work."""
+    import os
 
-    assert make_device("cpu") == torch.device("cpu")
-    if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="sim.device=cuda.*no CUDA device"):
-            make_device("cuda")
+    from hydra import compose, initialize_config_dir
+
+    from mpmtorch.app import build
+    from mpmtorch.app.config import ConfigError, register_configs, validate_common
+    from mpmtorch.app.simulate import run_simulate
+
+    register_configs()
+    config_dir = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
+
+    def cfg(*overrides):
+        with initialize_config_dir(config_dir=config_dir, version_base="1.3"):
+            return compose(config_name="simulate", overrides=["sim.n_cells=16", "sim.steps=2", *overrides])
+
+    assert cfg().sim.device == "cpu" and build.make_device("cpu") == torch.device("cpu")
+    with pytest.raises(ConfigError, match=r"sim\.device"):
+        validate_common(cfg("sim.device=tpu"))
     with pytest.raises(ValueError, match="sim.device must be one of"):
-        make_device("tpu")
+        build.make_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sim.device=cuda: no CUDA device"):
+            run_simulate(cfg("sim.device=cuda"), str(tmp_path / "run"))
