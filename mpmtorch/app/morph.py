@@ -109,15 +109,16 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
     torch.manual_seed(int(cfg.seed))
     dtype = build.DTYPES[cfg.sim.dtype]
     grid = build.make_grid(cfg.sim)
+    device = build.make_device(cfg.sim.device, cfg.sim.backend)
     if cfg.init_from:
         src = os.path.join(os.path.expanduser(cfg.init_from), "final.npz")
         if not os.path.exists(src):
             raise FileNotFoundError(f"init_from={cfg.init_from}: no final.npz there; point it at a finished morph run")
-        particles = _to_dtype(load_particles(src).particles, dtype)
+        particles = _to_dtype(load_particles(src).particles, dtype).to(device)
         check_body(particles, src)
         _check_inside(particles.x, grid, int(cfg.sim.order), "init_from", f"the bodies of {src}")
     else:
-        particles = make_body(cfg, grid, dtype)
+        particles = make_body(cfg, grid, dtype).to(device)
     resumed = _load_resumable(cfg, out_dir, particles.n) if cfg.resume else {}
     # Every check has passed: from here on the run writes.
     commit(out_dir, cfg)
@@ -235,6 +236,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     target_cfg = _stage_target(cfg, stage)
     target_x, target_mass, region = build.make_target_points(target_cfg, grid, dtype, int(cfg.seed), body=body,
                                                              refine=build.target_refine(cfg.loss))
+    target_x, target_mass = target_x.to(particles.x.device), target_mass.to(particles.x.device)
     if cfg.loss.grid_mass.weight > 0:
         # The target is not the simulator's to clamp: its points must lie where the grid-mass transfer fits.
         _check_inside(target_x, grid.refined(int(cfg.loss.grid_mass.target_refine)), int(cfg.sim.order),
