@@ -179,11 +179,8 @@ inline void check_transfer_inputs(const char* op, const at::Tensor& x, const at:
 
 inline void check_material_inputs(const char* op, const at::Tensor& F, const at::Tensor& mu, const at::Tensor& lam,
                            const at::Tensor& material) {
-  // The material math is 2D only (the 3D polar decomposition is not built yet).
-  TORCH_CHECK_VALUE(!(F.dim() == 3 && F.size(1) == 3 && F.size(2) == 3), op,
-                    ": F must have shape [N, 2, 2]; 3D stress (F of shape [N, 3, 3]) is not built yet");
-  TORCH_CHECK_VALUE(F.dim() == 3 && F.size(1) == 2 && F.size(2) == 2, op, ": F must have shape [N, 2, 2], got ",
-                    F.sizes());
+  TORCH_CHECK_VALUE(F.dim() == 3 && (F.size(1) == 2 || F.size(1) == 3) && F.size(2) == F.size(1), op,
+                    ": F must have shape [N, 2, 2] or [N, 3, 3], got ", F.sizes());
   TORCH_CHECK_TYPE(F.scalar_type() == at::kFloat || F.scalar_type() == at::kDouble, op,
                    ": F must be float32 or float64, got ", F.scalar_type());
   TORCH_CHECK_VALUE(F.is_contiguous(), op, ": F must be contiguous (call .contiguous())");

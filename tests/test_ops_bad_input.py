@@ -165,7 +165,7 @@ for _op in GRID_OPS:
 CASES += [
     ("g2p", "grid_v-2d", _set("grid_v", lambda kw: torch.zeros(*GRID_SMALL.res, dtype=torch.float64)), ValueError,
      r"grid_v must"),
-    ("kirchhoff_stress", "F-shape", _set("F", lambda kw: torch.zeros(N, 3, 3, dtype=torch.float64)), ValueError,
+    ("kirchhoff_stress", "F-shape", _set("F", lambda kw: torch.zeros(N, 4, 4, dtype=torch.float64)), ValueError,
      r"F must .*shape \[N, 2, 2\]"),
     ("kirchhoff_stress", "F-int", _set("F", lambda kw: kw["F"].to(torch.int32)), TypeError,
      r"F must be float32 or float64"),

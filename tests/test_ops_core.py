@@ -109,13 +109,13 @@ def test_3d_substep_gradcheck():
 
 
 @pytest.mark.parametrize("entry", ["public", "ops"])
-def test_3d_stress_is_refused(entry):
+def test_3d_stress_is_built(entry):
+    # Issue #11: F [N, 3, 3] is accepted (more in tests/test_stress3d.py); the rest state is stress-free.
     n = 4
     F = torch.eye(3, dtype=f64).repeat(n, 1, 1)
     args = (F, torch.ones(n, dtype=f64), torch.ones(n, dtype=f64), torch.zeros(n, dtype=torch.int32))
     fn = mpmtorch.kirchhoff_stress if entry == "public" else torch.ops.mpmtorch.kirchhoff_stress
-    with pytest.raises(ValueError, match=r"mpmtorch\.kirchhoff_stress: F must have shape \[N, 2, 2\]; 3D stress"):
-        fn(*args)
+    assert fn(*args).abs().max().item() == 0.0
 
 
 def test_3d_out_of_grid_is_typed_and_named():

@@ -13,17 +13,17 @@ namespace mpmtorch {
 namespace {
 
 struct CpuMaterial : CpuBackend {
-  template <typename T>
+  template <typename T, int D>
   static Status stress(const T* F, const T* mu, const T* lam, const int32_t* material, int64_t n, T* tau) {
     std::atomic<int64_t> first_bad{n};
     at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
       for (int64_t p = begin; p < end; ++p) {
-        Mat<T, 2> t = Mat<T, 2>::zero();
+        Mat<T, D> t = Mat<T, D>::zero();
         const int32_t id = material[p];
         const bool ok = id >= 0 && id < kNumMaterials &&
-                        kirchhoff_stress_2d<T>(id, Mat<T, 2>::load(F + p * 4), mu[p], lam[p], t);
+                        kirchhoff_stress<T>(id, Mat<T, D>::load(F + p * D * D), mu[p], lam[p], t);
         if (!ok) record_first(first_bad, p);
-        t.store(tau + p * 4);
+        t.store(tau + p * D * D);
       }
     });
     const int64_t p = first_bad.load();
@@ -33,15 +33,15 @@ struct CpuMaterial : CpuBackend {
                     : Status::at(StatusKind::kInvalidMaterial, StatusArg::kMaterial, p);
   }
 
-  template <typename T>
+  template <typename T, int D>
   static Status stress_backward(const T* G, const T* F, const T* mu, const T* lam, const int32_t* material, int64_t n,
                                 T* gF, T* gmu, T* glam) {
     at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
       for (int64_t p = begin; p < end; ++p) {
-        Mat<T, 2> grad_F;
-        kirchhoff_stress_2d_vjp<T>(material[p], Mat<T, 2>::load(F + p * 4), mu[p], lam[p],
-                                   Mat<T, 2>::load(G + p * 4), grad_F, gmu[p], glam[p]);
-        grad_F.store(gF + p * 4);
+        Mat<T, D> grad_F;
+        kirchhoff_stress_vjp<T>(material[p], Mat<T, D>::load(F + p * D * D), mu[p], lam[p],
+                                Mat<T, D>::load(G + p * D * D), grad_F, gmu[p], glam[p]);
+        grad_F.store(gF + p * D * D);
       }
     });
     return {};

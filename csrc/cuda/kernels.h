@@ -74,12 +74,12 @@ void g2p_backward_launch(const T* grad_v, const T* grad_C, const T* grid_v, cons
                          const SlotOrder& so, const GridSpec<T, D>& g, T* grad_grid_v, T* grad_x,
                          cudaStream_t stream);
 
-// Kirchhoff stress tau [N, 2, 2] of F [N, 2, 2]; undefined cases and bad ids go to flags[kFlagMaterial].
-template <typename T>
+// Kirchhoff stress tau [N, D, D] of F [N, D, D]; undefined cases and bad ids go to flags[kFlagMaterial].
+template <typename T, int D>
 void stress_launch(const T* F, const T* mu, const T* lam, const int32_t* material, int64_t n, T* tau, int64_t* flags,
                    cudaStream_t stream);
 
-template <typename T>
+template <typename T, int D>
 void stress_backward_launch(const T* grad_tau, const T* F, const T* mu, const T* lam, const int32_t* material,
                             int64_t n, T* gF, T* gmu, T* glam, cudaStream_t stream);
 

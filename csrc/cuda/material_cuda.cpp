@@ -14,11 +14,11 @@ namespace cuda {
 namespace {
 
 struct CudaMaterial : CudaBackend {
-  template <typename T>
+  template <typename T, int D>
   static Status stress(const T* F, const T* mu, const T* lam, const int32_t* material, int64_t n, T* tau) {
     const auto opts = at::TensorOptions().device(at::kCUDA, c10::cuda::current_device());
     auto flags = at::full({kNumFlags}, n, opts.dtype(at::kLong));
-    stress_launch<T>(F, mu, lam, material, n, tau, flags.data_ptr<int64_t>(), current_stream());
+    stress_launch<T, D>(F, mu, lam, material, n, tau, flags.data_ptr<int64_t>(), current_stream());
     if (c10::cuda::currentStreamCaptureStatusMayInitCtx() != c10::cuda::CaptureStatus::None) return {};
     const int64_t p = flags.cpu().data_ptr<int64_t>()[kFlagMaterial];
     if (p >= n) return {};
@@ -29,10 +29,10 @@ struct CudaMaterial : CudaBackend {
                                          : Status::at(StatusKind::kInvalidMaterial, StatusArg::kMaterial, p);
   }
 
-  template <typename T>
+  template <typename T, int D>
   static Status stress_backward(const T* G, const T* F, const T* mu, const T* lam, const int32_t* material, int64_t n,
                                 T* gF, T* gmu, T* glam) {
-    stress_backward_launch<T>(G, F, mu, lam, material, n, gF, gmu, glam, current_stream());
+    stress_backward_launch<T, D>(G, F, mu, lam, material, n, gF, gmu, glam, current_stream());
     return {};
   }
 };

@@ -1,10 +1,10 @@
-// The built-in material stress op and its backward op, written once for every backend. 2D only: F of shape
-// [N, 3, 3] is refused with a ValueError until the 3D material math exists.
+// The built-in material stress op and its backward op, written once for every backend, for D = 2 and 3 (the
+// dimension is F.size(1): F [N, D, D]).
 //
 // Backend policy B provides:
 //   B::guard(F)
-//   B::stress<T>(F, mu, lam, material, n, tau) -> Status      (kUndefinedStress / kInvalidMaterial with the particle)
-//   B::stress_backward<T>(grad_tau, F, mu, lam, material, n, gF, gmu, glam) -> Status
+//   B::stress<T, D>(F, mu, lam, material, n, tau) -> Status      (kUndefinedStress / kInvalidMaterial with the particle)
+//   B::stress_backward<T, D>(grad_tau, F, mu, lam, material, n, gF, gmu, glam) -> Status
 #pragma once
 
 #include <ATen/ATen.h>
@@ -29,9 +29,9 @@ struct MaterialOps {
     const int64_t n = F.size(0);
     if (n == 0) return tau;
     AT_DISPATCH_FLOATING_TYPES(F.scalar_type(), "kirchhoff_stress", [&] {
-      const Status st = B::template stress<scalar_t>(F.data_ptr<scalar_t>(), mu.data_ptr<scalar_t>(),
-                                                     lam.data_ptr<scalar_t>(), material.data_ptr<int32_t>(), n,
-                                                     tau.data_ptr<scalar_t>());
+      const auto fn = F.size(1) == 3 ? &B::template stress<scalar_t, 3> : &B::template stress<scalar_t, 2>;
+      const Status st = fn(F.data_ptr<scalar_t>(), mu.data_ptr<scalar_t>(), lam.data_ptr<scalar_t>(),
+                           material.data_ptr<int32_t>(), n, tau.data_ptr<scalar_t>());
       raise_if_failed(op, st, st.argument == StatusArg::kMaterial ? material : F);
     });
     return tau;
@@ -46,13 +46,15 @@ struct MaterialOps {
     thread_status() = Status{};
     check_material_inputs(op, F, mu, lam, material);
     const auto G = grad_tau.contiguous();
-    check_particles(op, "grad_tau", G, F.size(0), {2, 2}, F);
+    check_particles(op, "grad_tau", G, F.size(0), {F.size(1), F.size(1)}, F);
     const auto guard = B::guard(F);
     auto gF = at::zeros_like(F), gmu = at::zeros_like(mu), glam = at::zeros_like(lam);
     const int64_t n = F.size(0);
     if (n == 0) return {gF, gmu, glam};
     AT_DISPATCH_FLOATING_TYPES(F.scalar_type(), "kirchhoff_stress_backward", [&] {
-      const Status st = B::template stress_backward<scalar_t>(
+      const auto fn =
+          F.size(1) == 3 ? &B::template stress_backward<scalar_t, 3> : &B::template stress_backward<scalar_t, 2>;
+      const Status st = fn(
           G.data_ptr<scalar_t>(), F.data_ptr<scalar_t>(), mu.data_ptr<scalar_t>(), lam.data_ptr<scalar_t>(),
           material.data_ptr<int32_t>(), n, gF.data_ptr<scalar_t>(), gmu.data_ptr<scalar_t>(),
           glam.data_ptr<scalar_t>());

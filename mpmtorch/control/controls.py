@@ -26,7 +26,7 @@ CONTROL_MODES = ("add", "multiply", "set")
 
 
 def apply_control(F: torch.Tensor, U: torch.Tensor, mode: str) -> torch.Tensor:
-    """Apply one control U [N, 2, 2] to F [N, 2, 2] (differentiable in both)."""
+    """Apply one control U [N, D, D] to F [N, D, D], D = 2 or 3 (differentiable in both)."""
     if mode == "add":
         return F + U
     if mode == "multiply":
@@ -36,14 +36,16 @@ def apply_control(F: torch.Tensor, U: torch.Tensor, mode: str) -> torch.Tensor:
     raise ValueError(f"apply_control: mode must be one of {CONTROL_MODES}, got {mode!r}")
 
 
-def neutral_control(n: int, mode: str, dtype=torch.float64, device=None, F: Optional[torch.Tensor] = None):
-    """The control that leaves F unchanged: 0 for add, I for multiply, F itself (or I) for set."""
+def neutral_control(n: int, mode: str, dtype=torch.float64, device=None, F: Optional[torch.Tensor] = None,
+                    dim: int = 2):
+    """The control [n, dim, dim] that leaves F unchanged: 0 for add, I for multiply, F itself (or I) for set."""
+    D = int(dim)
     if mode == "add":
-        return torch.zeros(n, 2, 2, dtype=dtype, device=device)
+        return torch.zeros(n, D, D, dtype=dtype, device=device)
     if mode == "multiply":
-        return torch.eye(2, dtype=dtype, device=device).expand(n, 2, 2).clone()
+        return torch.eye(D, dtype=dtype, device=device).expand(n, D, D).clone()
     if mode == "set":
-        return F.detach().clone() if F is not None else torch.eye(2, dtype=dtype, device=device).expand(n, 2, 2).clone()
+        return F.detach().clone() if F is not None else torch.eye(D, dtype=dtype, device=device).expand(n, D, D).clone()
     raise ValueError(f"neutral_control: mode must be one of {CONTROL_MODES}, got {mode!r}")
 
 
@@ -134,7 +136,8 @@ def _copy_values(what: str, targets: Mapping[int, torch.Tensor], values: Mapping
 
 
 class FControl(Control):
-    """Deformation-gradient controls keyed by the step at which they act: ``{step: U [N, 2, 2]}`` in one mode."""
+    """Deformation-gradient controls keyed by the step at which they act: ``{step: U [N, D, D]}`` in one mode,
+    D = 2 or 3 (the same at every step)."""
 
     kind = "F"
 
@@ -146,18 +149,23 @@ class FControl(Control):
         for step, U in self.controls.items():
             if int(step) < 0:
                 raise ValueError(f"ControlSchedule: control steps must be >= 0, got {step}")
-            if not isinstance(U, torch.Tensor) or U.dim() != 3 or tuple(U.shape[1:]) != (2, 2):
-                raise ValueError(f"ControlSchedule: control at step {step} must be a [N, 2, 2] tensor")
+            if not isinstance(U, torch.Tensor) or U.dim() != 3 or tuple(U.shape[1:]) not in ((2, 2), (3, 3)):
+                got = list(U.shape) if isinstance(U, torch.Tensor) else type(U).__name__
+                raise ValueError(f"ControlSchedule: control at step {step} must be a [N, 2, 2] (2D) or [N, 3, 3] "
+                                 f"(3D) tensor, got {got}")
+        dims = {U.shape[1] for U in self.controls.values()}
+        if len(dims) > 1:
+            raise ValueError(f"ControlSchedule: controls mix dimensions {sorted(dims)}; use one D at every step")
 
     @classmethod
     def every(cls, stride: int, steps: int, n: int, mode: str = "add", dtype=torch.float64, device=None,
-              requires_grad: bool = True) -> "FControl":
+              requires_grad: bool = True, dim: int = 2) -> "FControl":
         """Neutral controls at steps 0, stride, 2 stride, ... < steps (the report's reduced control timesteps)."""
         if stride < 1:
             raise ValueError(f"ControlSchedule.every: stride must be >= 1, got {stride}")
         ctrl = {}
         for t in range(0, steps, stride):
-            U = neutral_control(n, mode, dtype, device)
+            U = neutral_control(n, mode, dtype, device, dim=dim)
             ctrl[t] = U.requires_grad_(requires_grad)
         return cls(ctrl, mode)
 
@@ -184,7 +192,7 @@ class FControl(Control):
 
     def neutral(self, step: int) -> list[torch.Tensor]:
         U = self.controls[step]
-        return [neutral_control(U.shape[0], self.mode, U.dtype, U.device)]
+        return [neutral_control(U.shape[0], self.mode, U.dtype, U.device, dim=U.shape[1])]
 
     def state_dict(self) -> dict:
         return {"kind": self.kind, "name": self._name, "mode": self.mode,

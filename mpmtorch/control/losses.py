@@ -30,7 +30,7 @@ class GridMassLoss:
     """Grid-mass loss against a target point cloud.
 
     Args:
-        target_x: [M, 2] target positions; target_mass: [M] target particle masses.
+        target_x: [M, D] target positions (D = grid.dim); target_mass: [M] target particle masses.
         grid: the Grid the masses are compared on (often the simulation grid refined by an integer factor).
         mass: [N] masses of the simulated particles.
         penalty: weight on nodes where the target mass is zero (1 = no penalty grid).
@@ -70,7 +70,7 @@ class GridMassLoss:
 
 
 class PositionLoss:
-    """sum_p 1/2 |x_p - x^_p|^2 with x^ [N, 2] matched one-to-one to the particles."""
+    """sum_p 1/2 |x_p - x^_p|^2 with x^ [N, D] matched one-to-one to the particles."""
 
     name = "position"
 
@@ -102,7 +102,7 @@ class DeformationPenalty:
     name = "deformation"
 
     def __call__(self, state: State) -> torch.Tensor:
-        eye = torch.eye(2, dtype=state.F.dtype, device=state.F.device)
+        eye = torch.eye(state.F.shape[1], dtype=state.F.dtype, device=state.F.device)
         return 0.5 * (state.F - eye).square().sum()
 
 

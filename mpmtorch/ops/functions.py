@@ -231,18 +231,17 @@ def p2g_mass(x, mass, origin, dx, res, order: int = 2, *, backend: str = "compil
 
 
 def kirchhoff_stress(F, mu, lam, material, *, backend: str = "compiled"):
-    """Kirchhoff stress tau = P F^T [N, 2, 2] of the built-in materials (2D; 3D F [N, 3, 3] is refused).
+    """Kirchhoff stress tau = P F^T [N, D, D] of the built-in materials, D = 2 or 3 (from F.shape[1]).
 
-    F: [N, 2, 2] deformation gradients. mu, lam: [N] Lame parameters (Pa). material: [N] int32 ids
+    F: [N, D, D] deformation gradients (3D: closest rotation by polar decomposition, mpmtorch/rotation3.h). mu, lam: [N] Lame parameters (Pa). material: [N] int32 ids
     (0 fixed-corotated, 1 neo-Hookean, 2 weakly compressible fluid). Differentiable in F, mu and lam.
     Neo-Hookean particles with J = det F <= 0 raise UndefinedStressError (the energy is undefined there).
     """
     op = "mpmtorch.kirchhoff_stress"
     _check_backend(op, backend)
-    if isinstance(F, torch.Tensor) and F.dim() == 3 and tuple(F.shape[1:]) == (3, 3):
-        raise ValueError(f"{op}: F must have shape [N, 2, 2]; 3D stress (F of shape [N, 3, 3]) is not built yet")
-    if not isinstance(F, torch.Tensor) or F.dim() != 3 or tuple(F.shape[1:]) != (2, 2):
-        raise ValueError(f"{op}: F must be a tensor of shape [N, 2, 2]")
+    if not isinstance(F, torch.Tensor) or F.dim() != 3 or tuple(F.shape[1:]) not in ((2, 2), (3, 3)):
+        got = tuple(F.shape) if isinstance(F, torch.Tensor) else type(F).__name__
+        raise ValueError(f"{op}: F must be a tensor of shape [N, 2, 2] or [N, 3, 3], got {got}")
     _check_tensor(op, "F", F, F.shape)
     n = F.shape[0]
     _check_tensor(op, "mu", mu, (n,), F)

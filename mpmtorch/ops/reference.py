@@ -16,7 +16,7 @@ from typing import Sequence
 
 import torch
 
-from . import errors
+from . import errors, rotation
 from .stencil import margins, width
 
 __all__ = [
@@ -145,11 +145,29 @@ def p2g_mass(x, mass, origin, dx, res, order):
     return grid_mass.reshape(*res)
 
 
+def _kirchhoff_stress_3d(F, mu, lam, material):
+    """3D twin, with the compiled op's errors: the first invalid id or undefined (neo-Hookean J <= 0) particle."""
+    if F.shape[0] == 0:
+        return _connected(torch.zeros_like(F), F, mu, lam)
+    invalid = (material < 0) | (material > 2)
+    undefined = (material == 1) & ~(rotation._det(F) > 0)
+    if bool((invalid | undefined).any()):
+        p = errors.first_index(invalid | undefined)
+        if bool(invalid[p]):
+            raise errors.from_status("mpmtorch.reference.kirchhoff_stress", "invalid_material", "material", p,
+                                     material)
+        raise errors.from_status("mpmtorch.reference.kirchhoff_stress", "undefined_stress", "F", p, F)
+    return rotation.kirchhoff_stress_3d(F, mu, lam, material)
+
+
 _ROTATION_EPS = {torch.float32: 1e-6, torch.float64: 1e-12}
 
 
 def kirchhoff_stress(F, mu, lam, material):
-    """Kirchhoff stress tau [N, 2, 2] of the built-in materials (ids as in mpmtorch.materials); 2D only."""
+    """Kirchhoff stress tau [N, D, D] of the built-in materials (ids as in mpmtorch.materials), D = F.shape[1];
+    3D is mpmtorch.ops.rotation.kirchhoff_stress_3d (the polar decomposition with the safe derivative)."""
+    if F.shape[1] == 3:
+        return _kirchhoff_stress_3d(F, mu, lam, material)
     if F.shape[0] == 0:
         return _connected(torch.zeros_like(F), F, mu, lam)
     J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]

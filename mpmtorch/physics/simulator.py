@@ -146,12 +146,12 @@ class Rollout:
 
 
 class Simulator(nn.Module):
-    """MLS-MPM on a 2D grid. Differentiable w.r.t. initial x, v, C, F, per-particle E and nu, masses, controls and
+    """MLS-MPM on a 2D or 3D grid (the grid's dimension D; particles.x [N, D]). Differentiable w.r.t. initial x, v, C, F, per-particle E and nu, masses, controls and
     the parameters of torch-defined materials.
 
     Args:
         grid: the Grid. materials: list of Material; a particle's ``material`` indexes it.
-        dt: time step (s). gravity: 2 floats (units/s^2). drag: the authors' velocity damping, v *= 1 - dt drag.
+        dt: time step (s). gravity: D floats (units/s^2). drag: the authors' velocity damping, v *= 1 - dt drag.
         walls: Walls (default: slip walls 3 nodes thick on every side).
         order: 2 (quadratic, default) or 3 (cubic B-spline).
         out_of_domain: 'clamp' (positions are clamped into the region where the stencil fits; the clamped component
@@ -183,8 +183,9 @@ class Simulator(nn.Module):
             raise ValueError(f"Simulator: order must be 2 (quadratic) or 3 (cubic), got {order!r}")
         if not (dt > 0):
             raise ValueError(f"Simulator: dt must be positive, got {dt}")
-        if len(gravity) != 2:
-            raise ValueError(f"Simulator: gravity must have 2 entries, got {gravity}")
+        if len(gravity) != grid.dim:
+            raise ValueError(f"Simulator: gravity must have {grid.dim} entries (one per axis of the {grid.dim}D grid), "
+                             f"got {tuple(gravity)}")
         if drag < 0 or dt * drag >= 1:
             raise ValueError(f"Simulator: drag must satisfy 0 <= dt * drag < 1, got drag {drag} with dt {dt}")
         if dt_policy not in ("warn", "error", "ignore"):
@@ -208,7 +209,7 @@ class Simulator(nn.Module):
         if not (min_J >= 0):
             raise ValueError(f"Simulator: min_J must be >= 0, got {min_J}")
         self.min_J = float(min_J)
-        self._wall_kind, self._wall_band = self.walls.kernel_args()
+        self._wall_kind, self._wall_band = self.walls.kernel_args(grid.dim)
         self._dt_reported = False  # 'warn' reports once per simulator, not once per rollout of an optimization
 
     # ------------------------------------------------------------------------------------------------ set-up
@@ -217,8 +218,10 @@ class Simulator(nn.Module):
         """Validate a particle set once and derive the per-particle constants of a rollout."""
         p = particles
         n = p.n
-        if p.x.dim() != 2 or p.x.shape[1] != 2:
-            raise ValueError(f"Simulator: particles.x must be [N, 2], got {list(p.x.shape)}")
+        D = self.grid.dim
+        if p.x.dim() != 2 or p.x.shape[1] != D:
+            raise ValueError(f"Simulator: particles.x must be [N, {D}] on this {D}D grid (res {self.grid.res}), got "
+                             f"{list(p.x.shape)}")
         if p.x.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"Simulator: particles.x must be float32 or float64, got {p.x.dtype}")
         for name in ("mass", "vol", "E", "nu"):
@@ -235,6 +238,12 @@ class Simulator(nn.Module):
             raise ValueError("Simulator: Poisson ratio nu must lie in (-1, 0.5) for every particle")
         if n and not bool((p.mass > 0).all() and (p.vol > 0).all()):
             raise ValueError("Simulator: particle masses and volumes must be positive")
+        if D == 3:
+            for k, m in enumerate(self.materials):
+                if (m.declares("project") or m.declares("reset")) and bool((mat == k).any()):
+                    raise ValueError(f"Simulator: material {type(m).__name__} (id {k}) has a plastic projection or "
+                                     f"an F reset that is 2D only; 3D supports the elastic built-in materials and "
+                                     f"torch stresses")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []
@@ -283,7 +292,7 @@ class Simulator(nn.Module):
     # ------------------------------------------------------------------------------------------------ one step
 
     def stress(self, F: torch.Tensor, plastic, body: Body) -> torch.Tensor:
-        """Kirchhoff stress [N, 2, 2] of every particle. plastic: State.plastic (name -> [N]; a tensor means Jp)."""
+        """Kirchhoff stress [N, D, D] of every particle. plastic: State.plastic (name -> [N]; a tensor means Jp)."""
         if isinstance(plastic, torch.Tensor):
             plastic = {"Jp": plastic}
         mu, lam = body.mu, body.lam
@@ -418,7 +427,7 @@ class Simulator(nn.Module):
             self._check_inside(new, t, state)
         if self.min_J > 0:
             F = new.F.detach()
-            J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+            J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0] if F.shape[1] == 2 else torch.linalg.det(F)
             crushed = J.abs() < self.min_J
             if bool(crushed.any()):
                 p = int(torch.nonzero(crushed)[0])

@@ -1,4 +1,6 @@
-// Kirchhoff stress tau = P F^T of the built-in materials, each beside its VJP. 2D closed forms.
+// Kirchhoff stress tau = P F^T of the built-in materials, each beside its VJP. 2D closed forms here; the 3D stresses
+// (polar decomposition with a safe derivative) are in mpmtorch/rotation3.h. kirchhoff_stress / kirchhoff_stress_vjp
+// at the end pick the dimension from the matrix type, for kernels templated on D.
 //
 // Material ids (keep in sync with mpmtorch/materials.py):
 //   0 fixed-corotated (Stomakhin et al. 2012): P = 2 mu (F - R) + lam (J - 1) cof(F), R the closest rotation
@@ -8,6 +10,7 @@
 #pragma once
 
 #include "mpmtorch/common.h"
+#include "mpmtorch/rotation3.h"
 
 namespace mpmtorch {
 
@@ -154,6 +157,29 @@ MPM_HOST_DEVICE void kirchhoff_stress_2d_vjp(int32_t material, const Mat<T, 2>& 
     grad_lam = grad_mu;
     return;
   }
+}
+
+// Dimension-generic entry points (overloads on Mat<T, 2> / Mat<T, 3>) for kernels templated on D.
+template <typename T>
+MPM_HOST_DEVICE bool kirchhoff_stress(int32_t material, const Mat<T, 2>& F, T mu, T lam, Mat<T, 2>& tau) {
+  return kirchhoff_stress_2d<T>(material, F, mu, lam, tau);
+}
+
+template <typename T>
+MPM_HOST_DEVICE bool kirchhoff_stress(int32_t material, const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& tau) {
+  return kirchhoff_stress_3d<T>(material, F, mu, lam, tau);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void kirchhoff_stress_vjp(int32_t material, const Mat<T, 2>& F, T mu, T lam, const Mat<T, 2>& G,
+                                          Mat<T, 2>& grad_F, T& grad_mu, T& grad_lam) {
+  kirchhoff_stress_2d_vjp<T>(material, F, mu, lam, G, grad_F, grad_mu, grad_lam);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void kirchhoff_stress_vjp(int32_t material, const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
+                                          Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+  kirchhoff_stress_3d_vjp<T>(material, F, mu, lam, G, grad_F, grad_mu, grad_lam);
 }
 
 }  // namespace mpmtorch
