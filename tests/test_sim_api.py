@@ -247,7 +247,9 @@ def test_bad_arguments_raise_clear_errors():
     with pytest.raises(ValueError, match="state has 3 particles"):
         sim.rollout(p, 1, state=Particles.uniform(disk(3), 1.0, 1e-3, 1e3, 0.3).initial_state())
     with pytest.raises(ValueError, match="control at step 0 must be a"):
-        ControlSchedule({0: torch.zeros(n, 3, 3, dtype=f64)}, "add")
+        ControlSchedule({0: torch.zeros(n, 4, 4, dtype=f64)}, "add")
+    with pytest.raises(ValueError, match=r"control at step 0 must be a \[N, 2, 2\] tensor on this 2D simulation"):
+        sim.rollout(p, 1, controls=ControlSchedule({0: torch.zeros(n, 3, 3, dtype=f64)}, "add"))  # 3D on 2D
 
 
 def test_walls_and_grid_validation():

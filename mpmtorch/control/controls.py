@@ -188,6 +188,10 @@ class FControl(Control):
         U = self.controls.get(step)
         if U is None:
             return state, body
+        D = state.F.shape[1]
+        if U.dim() != 3 or tuple(U.shape[1:]) != (D, D):
+            raise ValueError(f"ControlSchedule: control at step {step} must be a [N, {D}, {D}] tensor on this {D}D "
+                             f"simulation, got {list(U.shape)}")
         return state.replace(F=apply_control(state.F, U, self.mode).contiguous()), body
 
     def neutral(self, step: int) -> list[torch.Tensor]:
