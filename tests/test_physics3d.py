@@ -240,3 +240,27 @@ def test_bad_input_in_3d_is_named():
     p3 = Particles.uniform(ball(5, (0.5, 0.5, 0.5), 0.1), 1.0, 1e-3, 1e3, 0.3)
     with pytest.raises(ValueError, match="2D only"):
         Simulator(grid, [Snow()], gravity=(0, 0, 0)).rollout(p3, 1)
+
+
+def test_sphere_to_torus_morph_tiny():
+    """Issue #11 item 4 at library level (the Hydra app is still 2D): F controls pull a sphere toward a torus on an
+    10^3-cell grid; a few Adam steps on the grid-mass loss lower it."""
+    from mpmtorch.shapes.solids import sample_particles_3d, sphere, torus
+
+    grid = Grid.cube(10)
+    body = sample_particles_3d(sphere((0.5, 0.5, 0.5), 0.2), grid.dx, ppc=1, E=2e2, nu=0.3)
+    target = sample_particles_3d(torus((0.5, 0.5, 0.5), 0.2, 0.08), grid.dx, ppc=1)
+    sim = Simulator(grid, dt=2e-3, gravity=(0.0, 0.0, 0.0), walls=Walls.all("slip", 2), dt_policy="ignore")
+    loss_fn = GridMassLoss(target.x, target.mass, grid, body.mass)
+    ctrl = FControl.every(4, 8, body.n, "add", dim=3)
+    params = [ctrl.controls[t] for t in ctrl.steps]
+    opt = torch.optim.Adam(params, lr=0.05)
+    losses = []
+    for _ in range(4):
+        opt.zero_grad()
+        loss = loss_fn(sim.rollout(body, 8, controls=ctrl).final)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert all(math.isfinite(v) for v in losses)
+    assert losses[-1] < losses[0], losses
