@@ -40,7 +40,7 @@ struct CudaSubstep : CudaBackend {
   template <typename T, int D, int Order>
   static Status substep(const at::Tensor& x, const ParticleInputs<T, D>& in, const T* F, const GridSpec<T, D>& g,
                         const GridUpdateParams<T, D>& gp, T dt, bool clamp, const SubstepOutputs<T, D>& out) {
-    auto flags = make_flags(x, in.n);
+    at::Tensor flags = make_flags(x, in.n);
     const CellOrder cells = sort_by_cell<T, D, Order>(x, g, flags);
     const Grids grids = build_grid<T, D, Order>(x, in, cells, g, gp, dt);
     advect_launch<T, D, Order>(in.x, F, in.n, cells.order.data_ptr<int64_t>(), g, dt, clamp,
@@ -56,7 +56,7 @@ struct CudaSubstep : CudaBackend {
     // The CPU backward reads the forward's v', C' instead of recomputing G2P; the GPU kernel still recomputes them
     // in its fused pass (same values). Reading them is a measured follow-up on a GPU.
     const int64_t nodes = g.num_nodes();
-    auto flags = make_flags(x, in.n);
+    at::Tensor flags = make_flags(x, in.n);
     const CellOrder cells = sort_by_cell<T, D, Order>(x, g, flags);
     const Grids grids = build_grid<T, D, Order>(x, in, cells, g, gp, dt);
     auto grad_grid_v = at::zeros({nodes, D}, x.options());

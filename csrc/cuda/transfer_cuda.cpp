@@ -15,7 +15,7 @@ struct CudaTransfer : CudaBackend {
   template <typename T, int D, int Order>
   static Status p2g(const at::Tensor& x, const ParticleInputs<T, D>& in, const GridSpec<T, D>& g, T dt, T* grid_mass,
                     T* grid_momentum) {
-    auto flags = make_flags(x, in.n);
+    at::Tensor flags = make_flags(x, in.n);
     const CellOrder cells = sort_by_cell<T, D, Order>(x, g, flags);
     p2g_launch<T, D, Order>(in, cells.slots(), g, dt, grid_mass, grid_momentum, current_stream());
     return read_status(flags, x);
@@ -24,7 +24,7 @@ struct CudaTransfer : CudaBackend {
   template <typename T, int D, int Order>
   static Status p2g_backward(const at::Tensor& x, const ParticleInputs<T, D>& in, const GridSpec<T, D>& g, T dt,
                              const T* ggm, const T* ggp, const P2GGrads<T, D>& out) {
-    auto flags = make_flags(x, in.n);
+    at::Tensor flags = make_flags(x, in.n);
     p2g_backward_launch<T, D, Order>(ggm, ggp, in, /*order=*/nullptr, g, dt, /*accumulate_x=*/false, out,
                                      flags.data_ptr<int64_t>(), current_stream());
     return read_status(flags, x);
@@ -32,7 +32,7 @@ struct CudaTransfer : CudaBackend {
 
   template <typename T, int D, int Order>
   static Status g2p(const at::Tensor& x, const T* grid_v, const GridSpec<T, D>& g, T* v, T* C) {
-    auto flags = make_flags(x, x.size(0));
+    at::Tensor flags = make_flags(x, x.size(0));
     g2p_launch<T, D, Order>(grid_v, x.data_ptr<T>(), x.size(0), g, v, C, flags.data_ptr<int64_t>(),
                             current_stream());
     return read_status(flags, x);
@@ -41,7 +41,7 @@ struct CudaTransfer : CudaBackend {
   template <typename T, int D, int Order>
   static Status g2p_backward(const at::Tensor& x, const T* gv, const T* gC, const T* grid_v, const GridSpec<T, D>& g,
                              T* grad_grid_v, T* grad_x) {
-    auto flags = make_flags(x, x.size(0));
+    at::Tensor flags = make_flags(x, x.size(0));
     const CellOrder cells = sort_by_cell<T, D, Order>(x, g, flags);
     g2p_backward_launch<T, D, Order>(gv, gC, grid_v, x.data_ptr<T>(), x.size(0), cells.slots(), g, grad_grid_v,
                                      grad_x, current_stream());
@@ -50,7 +50,7 @@ struct CudaTransfer : CudaBackend {
 
   template <typename T, int D, int Order>
   static Status p2g_mass(const at::Tensor& x, const T* mass, const GridSpec<T, D>& g, T* grid_mass) {
-    auto flags = make_flags(x, x.size(0));
+    at::Tensor flags = make_flags(x, x.size(0));
     const CellOrder cells = sort_by_cell<T, D, Order>(x, g, flags);
     p2g_mass_launch<T, D, Order>(x.data_ptr<T>(), mass, x.size(0), cells.slots(), g, grid_mass, current_stream());
     return read_status(flags, x);
@@ -59,7 +59,7 @@ struct CudaTransfer : CudaBackend {
   template <typename T, int D, int Order>
   static Status p2g_mass_backward(const at::Tensor& x, const T* ggm, const T* mass, const GridSpec<T, D>& g, T* gx,
                                   T* gm) {
-    auto flags = make_flags(x, x.size(0));
+    at::Tensor flags = make_flags(x, x.size(0));
     p2g_mass_backward_launch<T, D, Order>(ggm, x.data_ptr<T>(), mass, x.size(0), g, gx, gm,
                                           flags.data_ptr<int64_t>(), current_stream());
     return read_status(flags, x);

@@ -60,6 +60,13 @@ CFL_LIMIT = 1.0
 DEFAULT_MASS_THRESHOLD_RATIO = 1e-9
 
 
+
+def _det(F: torch.Tensor) -> torch.Tensor:
+    """det F [N] of F [N, D, D]; 2D in closed form (exact, as the kernels compute it)."""
+    if F.shape[-1] == 2:
+        return F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+    return torch.linalg.det(F)
+
 @dataclass
 class Body:
     """Per-particle constants of one rollout, derived from Particles (mu and lam stay differentiable in E, nu), and
@@ -170,12 +177,12 @@ class Rollout:
 
 
 class Simulator(nn.Module):
-    """MLS-MPM on a 2D grid. Differentiable w.r.t. initial x, v, C, F, per-particle E and nu, masses, controls and
+    """MLS-MPM on a 2D or 3D grid (the grid's dimension D; particles.x [N, D]). Differentiable w.r.t. initial x, v, C, F, per-particle E and nu, masses, controls and
     the parameters of torch-defined materials.
 
     Args:
         grid: the Grid. materials: list of Material; a particle's ``material`` indexes it.
-        dt: time step (s). gravity: 2 floats (units/s^2). drag: the authors' velocity damping, v *= 1 - dt drag.
+        dt: time step (s). gravity: D floats (units/s^2). drag: the authors' velocity damping, v *= 1 - dt drag.
         walls: Walls (default: slip walls 3 nodes thick on every side).
         order: 2 (quadratic, default) or 3 (cubic B-spline).
         out_of_domain: 'clamp' (positions are clamped into the region where the stencil fits; the clamped component
@@ -239,8 +246,9 @@ class Simulator(nn.Module):
             raise ValueError(f"Simulator: order must be 2 (quadratic) or 3 (cubic), got {order!r}")
         if not (dt > 0):
             raise ValueError(f"Simulator: dt must be positive, got {dt}")
-        if len(gravity) != 2:
-            raise ValueError(f"Simulator: gravity must have 2 entries, got {gravity}")
+        if len(gravity) != grid.dim:
+            raise ValueError(f"Simulator: gravity must have {grid.dim} entries (one per axis of the {grid.dim}D grid), "
+                             f"got {tuple(gravity)}")
         if drag < 0 or dt * drag >= 1:
             raise ValueError(f"Simulator: drag must satisfy 0 <= dt * drag < 1, got drag {drag} with dt {dt}")
         if not (min_J >= 0):
@@ -256,7 +264,7 @@ class Simulator(nn.Module):
         self.out_of_domain = out_of_domain
         self.mass_threshold = None if mass_threshold is None else float(mass_threshold)
         self.min_J = float(min_J)
-        self._wall_kind, self._wall_band = self.walls.kernel_args()
+        self._wall_kind, self._wall_band = self.walls.kernel_args(grid.dim)
         self._domain_cache = {}  # (dtype, device) -> (lo [2], hi [2]): the box where a stencil fits
 
     # ------------------------------------------------------------------------------------------------ nn.Module
@@ -283,7 +291,8 @@ class Simulator(nn.Module):
 
     def get_extra_state(self) -> dict:
         """The scene constants, in plain numbers and strings (a state_dict stays loadable with weights_only=True)."""
-        walls = (self.walls.left, self.walls.right, self.walls.bottom, self.walls.top)
+        walls = (self.walls.left, self.walls.right, self.walls.bottom, self.walls.top, self.walls.back,
+                 self.walls.front)
         return {"grid": {"res": list(self.grid.res), "dx": self.grid.dx, "origin": list(self.grid.origin)},
                 "dt": self.dt, "gravity": list(self.gravity), "drag": self.drag,
                 "walls": [[w.kind, int(w.band)] for w in walls], "order": self.order,
@@ -307,8 +316,10 @@ class Simulator(nn.Module):
         """Validate a particle set once and derive the per-particle constants of a rollout."""
         p = particles
         n = p.n
-        if p.x.dim() != 2 or p.x.shape[1] != 2:
-            raise ValueError(f"Simulator: particles.x must be [N, 2], got {list(p.x.shape)}")
+        D = self.grid.dim
+        if p.x.dim() != 2 or p.x.shape[1] != D:
+            raise ValueError(f"Simulator: particles.x must be [N, {D}] on this {D}D grid (res {self.grid.res}), got "
+                             f"{list(p.x.shape)}")
         if p.x.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"Simulator: particles.x must be float32 or float64, got {p.x.dtype}")
         for name in ("mass", "vol", "E", "nu"):
@@ -349,6 +360,12 @@ class Simulator(nn.Module):
                 threshold = DEFAULT_MASS_THRESHOLD_RATIO * mean_mass
         elif threshold is None:
             threshold = DEFAULT_MASS_THRESHOLD_RATIO
+        if D == 3:
+            for k, m in enumerate(self.materials):
+                if counts[k] and (m.declares("project") or m.declares("reset")):
+                    raise ValueError(f"Simulator: material {type(m).__name__} (id {k}) has a plastic projection or "
+                                     f"an F reset that is 2D only; 3D supports the elastic built-in materials and "
+                                     f"torch stresses")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []
@@ -402,7 +419,7 @@ class Simulator(nn.Module):
     # ------------------------------------------------------------------------------------------------ one step
 
     def stress(self, F: torch.Tensor, plastic, body: Body) -> torch.Tensor:
-        """Kirchhoff stress [N, 2, 2] of every particle. plastic: State.plastic (name -> [N]; a tensor means Jp)."""
+        """Kirchhoff stress [N, D, D] of every particle. plastic: State.plastic (name -> [N]; a tensor means Jp)."""
         if isinstance(plastic, torch.Tensor):
             plastic = {"Jp": plastic}
         mu, lam = body.mu, body.lam
@@ -580,9 +597,7 @@ class Simulator(nn.Module):
                 lo, hi = self._domain(x)
                 bad.append(~((x >= lo) & (x < hi)).all())
             elif name == "J":
-                F = state.F.detach()
-                J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
-                bad.append((J.abs() < self.min_J).any())
+                bad.append((_det(state.F.detach()).abs() < self.min_J).any())
             else:
                 bad.append(~torch.isfinite(getattr(state, name).detach()).all())
         return torch.stack(bad)
@@ -595,8 +610,7 @@ class Simulator(nn.Module):
                 # last_good_state is that step's (inside) input.
                 self._check_inside(new, t, state)
             elif name == "J":
-                F = new.F.detach()
-                J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+                J = _det(new.F.detach())
                 crushed = J.abs() < self.min_J
                 if bool(crushed.any()):
                     p = int(torch.nonzero(crushed)[0])
