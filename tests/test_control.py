@@ -59,19 +59,48 @@ def test_line_search_never_accepts_an_increase():
     assert any(h.line_search_trials > len(problem.controls) for h in result.history)
 
 
-def test_algorithm1_detects_convergence_on_a_reachable_target():
+def _reachable_target_problem(steps=20):
     grid = Grid.square(16)
     body = sample_particles(disk((0.5, 0.5), 0.4), grid.dx, ppc=4, E=50.0, nu=0.3)
     sim = Simulator(grid, [FixedCorotated()], dt=0.9 * Simulator(grid, dt=1.0).stable_dt(body), dt_policy="ignore")
-    steps = 20
     g = torch.Generator().manual_seed(0)
     true_U = {0: 0.05 * torch.randn(body.n, 2, 2, generator=g, dtype=torch.float64)}
     with torch.no_grad():
         target = sim.rollout(body, steps, ControlSchedule(true_U, "add")).final.x
     controls = ControlSchedule.every(steps, steps, body.n, "add", requires_grad=False)
-    problem = ControlProblem(sim, body, steps, controls, CompositeLoss([WeightedTerm(PositionLoss(target), 1.0)]))
-    result = Algorithm1(step_size=0.05, max_iterations=60, tol=1e-2).run(problem)
-    assert result.converged and result.iterations < 60
+    return ControlProblem(sim, body, steps, controls, CompositeLoss([WeightedTerm(PositionLoss(target), 1.0)]))
+
+
+def test_relative_decrease_is_an_early_stop_not_convergence():
+    result = Algorithm1(step_size=0.05, max_iterations=60, early_stop_rel_tol=1e-2).run(_reachable_target_problem())
+    assert result.stop_reason == "early_stop" and not result.converged and result.iterations < 60
+    assert result.history[-1].accepted and result.history[-1].extra["rel_decrease"] < 1e-2
+
+
+def test_report_convergence_runs_past_the_relative_rule_until_an_iteration_finds_no_decrease():
+    """Report §5.3: running to convergence ends only when a whole temporal iteration finds no sufficient decrease.
+    The relative-decrease rule would stop this run early; the report's rule goes on, lowers the loss further, and
+    stops at the first iteration whose line search fails at every control step."""
+    kw = dict(step_size=0.05, max_trials=2, max_iterations=200)
+    early = Algorithm1(early_stop_rel_tol=1e-2, **kw).run(_reachable_target_problem())
+    solver = Algorithm1(**kw)
+    full = solver.run(_reachable_target_problem())
+    assert early.stop_reason == "early_stop"
+    assert full.stop_reason == "converged" and full.converged and solver.stop_reason == "converged"
+    assert early.iterations < full.iterations < 200
+    assert full.loss < early.loss
+    assert not full.history[-1].accepted and all(h.accepted for h in full.history[:-1])
+    assert solver.state_dict()["stop_reason"] == "converged"
+
+
+def test_iteration_cap_and_old_tol_name_are_recorded():
+    result = Algorithm1(step_size=0.05, max_iterations=2).run(_reachable_target_problem())
+    assert result.stop_reason == "max_iterations" and not result.converged
+    assert Algorithm1(tol=1e-3).early_stop_rel_tol == 1e-3
+    with pytest.raises(ValueError, match="early_stop_rel_tol"):
+        Algorithm1(tol=1e-3, early_stop_rel_tol=1e-2)
+    with pytest.raises(ValueError, match="early_stop_rel_tol"):
+        Algorithm1(early_stop_rel_tol=-1.0)
 
 
 def test_nonfinite_iterations_are_rejected_and_controls_stay_finite():

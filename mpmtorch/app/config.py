@@ -294,6 +294,10 @@ class Algorithm1Config(SolverConfig):
     shrink: float = 0.5
     max_trials: int = 8
     armijo: float = 1e-4
+    # Optional early stop, not convergence (which is a temporal iteration with no accepted step): stop when an
+    # iteration lowers the loss by less than this (relative). null: off, run to convergence or max_iterations.
+    early_stop_rel_tol: Optional[float] = None
+    tol: Optional[float] = None  # the old name of early_stop_rel_tol
 
 
 @dataclass
@@ -500,7 +504,9 @@ def validate(cfg) -> None:
         _check(op.kind == op.algorithm, "optim.kind", f"follows optim.algorithm ({op.algorithm!r}); choose the "
                f"optimizer with optim={op.kind}, got {op.kind!r}")
     _check(op.max_iterations >= 0, "optim.max_iterations", "must be >= 0")
-    _check(op.tol >= 0, "optim.tol", "must be >= 0")
+    _check(op.get("tol") is None or op.tol >= 0, "optim.tol", "must be >= 0")
+    _check(op.get("early_stop_rel_tol") is None or op.early_stop_rel_tol >= 0, "optim.early_stop_rel_tol",
+           "must be null (off) or >= 0")
     _check(op.on_nonfinite in NONFINITE, "optim.on_nonfinite", f"must be one of {list(NONFINITE)}")
     if "step_size" in op:
         _check(op.step_size > 0, "optim.step_size", f"must be positive, got {op.step_size}")

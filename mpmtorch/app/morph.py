@@ -88,6 +88,8 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
         "stages": stages,
         "iterations": sum(s["iterations"] for s in stages),
         "converged": all(s["converged"] for s in stages),
+        "stop_reason": stages[-1]["stop_reason"],
+        "stop_reasons": [s["stop_reason"] for s in stages],
         "wall_time_s": time.perf_counter() - t_start,
         "loss": stages[-1]["loss"],
         "loss_terms": stages[-1]["loss_terms"],
@@ -196,6 +198,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         "stage": stage,
         "iterations": solver.iteration,
         "converged": bool(solver.converged),
+        # Which rule ended the stage: converged | early_stop | max_iterations | nonfinite (solvers.STOP_REASONS).
+        "stop_reason": getattr(solver, "stop_reason", "") or ("converged" if solver.converged else "max_iterations"),
         "loss": float(total),
         "loss_terms": {k: float(v) for k, v in terms.items()},
         "initial_loss": initial_loss,

@@ -11,8 +11,16 @@ take the gradient of the loss w.r.t. the tensors of step k alone (every kind's) 
 backtracking line search (halve the step until the Armijo condition L(U - a d) <= L(U) - c a <g, d> holds, at most
 ``max_trials`` halvings); with ``normalized=True`` the direction is d = g / |g| (|g| over all of step k's tensors) as
 in the authors' code. The states at all later control steps are taken from the accepted trial rollout, so optimizing
-step k only simulates from k on. A temporal iteration that lowers the loss by less than ``tol`` (relative) means
-convergence.
+step k only simulates from k on.
+
+Stop rules of Algorithm 1, recorded as ``stop_reason`` (see ``STOP_REASONS``):
+
+- ``converged`` -- the report's rule (§5.3, "running to convergence"): a whole temporal iteration in which the line
+  search finds a sufficient (Armijo) decrease at no control step. The next iteration would repeat this one exactly.
+- ``early_stop`` -- optional and off by default: a temporal iteration that lowers the loss by less than
+  ``early_stop_rel_tol`` (relative). It is *not* convergence: ``converged`` stays False.
+- ``max_iterations`` -- the iteration cap was reached first.
+- ``nonfinite`` -- ``on_nonfinite='stop'`` and a rollout or gradient was non-finite.
 
 Joint: all controls at once with Adam or L-BFGS, one full rollout per evaluation.
 
@@ -36,6 +44,8 @@ from ..physics.simulator import Simulator
 from ..physics.stability import SimulationError
 
 NONFINITE_POLICIES = ("skip", "stop")
+# Why a solver stopped; "" while it has not stopped.
+STOP_REASONS = ("converged", "early_stop", "max_iterations", "nonfinite")
 # After a rejected (non-finite) joint iteration the controls return to the last finite point and the learning rate
 # is multiplied by this, so the run continues instead of repeating the same step.
 NONFINITE_LR_SHRINK = 0.5
@@ -63,6 +73,7 @@ class SolveResult:
     converged: bool
     stopped_nonfinite: bool
     history: list
+    stop_reason: str = ""  # one of STOP_REASONS
 
 
 class ControlProblem:
@@ -113,24 +124,36 @@ class Algorithm1:
     """The report's Algorithm 1 with a backtracking line search."""
 
     def __init__(self, step_size: float = 0.1, normalized: bool = True, shrink: float = 0.5, max_trials: int = 8,
-                 armijo: float = 1e-4, tol: float = 1e-3, max_iterations: int = 10, on_nonfinite: str = "skip"):
+                 armijo: float = 1e-4, max_iterations: int = 10, on_nonfinite: str = "skip",
+                 early_stop_rel_tol: Optional[float] = None, tol: Optional[float] = None):
+        if tol is not None:  # the name this early stop had when it was (wrongly) called convergence
+            if early_stop_rel_tol is not None and early_stop_rel_tol != tol:
+                raise ValueError(f"Algorithm1: tol is the old name of early_stop_rel_tol; give one, got "
+                                 f"tol={tol!r} and early_stop_rel_tol={early_stop_rel_tol!r}")
+            early_stop_rel_tol = tol
         if not (step_size > 0 and 0 < shrink < 1 and max_trials >= 1 and armijo >= 0 and max_iterations >= 0):
             raise ValueError("Algorithm1: need step_size > 0, 0 < shrink < 1, max_trials >= 1, armijo >= 0, "
                              "max_iterations >= 0")
         if on_nonfinite not in NONFINITE_POLICIES:
             raise ValueError(f"Algorithm1: on_nonfinite must be one of {NONFINITE_POLICIES}, got {on_nonfinite!r}")
+        if early_stop_rel_tol is not None and not early_stop_rel_tol >= 0:
+            raise ValueError(f"Algorithm1: early_stop_rel_tol must be None (off) or >= 0, got {early_stop_rel_tol!r}")
         self.step_size, self.normalized, self.shrink = step_size, normalized, shrink
-        self.max_trials, self.armijo, self.tol = max_trials, armijo, tol
+        self.max_trials, self.armijo, self.early_stop_rel_tol = max_trials, armijo, early_stop_rel_tol
         self.max_iterations, self.on_nonfinite = max_iterations, on_nonfinite
         self.iteration = 0
         self.converged = False
+        self.stop_reason = ""
         self.history: list = []
 
     def state_dict(self) -> dict:
-        return {"iteration": self.iteration, "converged": self.converged, "history": [asdict(h) for h in self.history]}
+        return {"iteration": self.iteration, "converged": self.converged, "stop_reason": self.stop_reason,
+                "history": [asdict(h) for h in self.history]}
 
     def load_state_dict(self, sd: dict) -> None:
         self.iteration, self.converged = int(sd["iteration"]), bool(sd["converged"])
+        # Checkpoints from before stop reasons: a converged run stopped by the only rule there was.
+        self.stop_reason = str(sd.get("stop_reason", "converged" if self.converged else ""))
         self.history = [IterationRecord(**h) for h in sd["history"]]
 
     def _trial_loss(self, problem: ControlProblem, state: State, k: int, later: list):
@@ -149,7 +172,9 @@ class Algorithm1:
         with torch.no_grad():
             total, terms, r = problem.evaluate(keep=steps)
         loss, cur_terms, cache = float(total), _as_floats(terms), dict(r.states)
-        while self.iteration < self.max_iterations and not self.converged and not stopped:
+        if self.stop_reason in ("early_stop", "nonfinite"):
+            self.stop_reason = ""  # a resumed run continues past an optional stop; convergence is final
+        while self.iteration < self.max_iterations and not self.stop_reason:
             t0 = time.perf_counter()
             loss_start = loss
             trials_total, rejected, grad_sq, last_alpha, accepted_any = 0, 0, 0.0, 0.0, False
@@ -208,16 +233,29 @@ class Algorithm1:
                     U.requires_grad_(False)
             self.iteration += 1
             rel = (loss_start - loss) / max(abs(loss_start), 1e-300)
-            # No accepted step at any control step means the deterministic next iteration would repeat this one.
-            self.converged = (not stopped) and (rel < self.tol or not accepted_any)
+            # The report's convergence: no accepted step at any control step, so the deterministic next iteration
+            # would repeat this one.
+            self.converged = (not stopped) and not accepted_any
+            if stopped:
+                self.stop_reason = "nonfinite"
+            elif self.converged:
+                self.stop_reason = "converged"
+            elif self.early_stop_rel_tol is not None and rel < self.early_stop_rel_tol:
+                self.stop_reason = "early_stop"
+            elif self.iteration >= self.max_iterations:
+                self.stop_reason = "max_iterations"
             rec = IterationRecord(self.iteration, loss, cur_terms, math.sqrt(grad_sq), last_alpha, trials_total,
-                                  accepted_any, rejected, time.perf_counter() - t0)
+                                  accepted_any, rejected, time.perf_counter() - t0,
+                                  extra={"rel_decrease": rel, "stop_reason": self.stop_reason})
             self.history.append(rec)
             if callback is not None:
                 callback(rec)
         for U in problem.controls.parameters():
             U.requires_grad_(False)
-        return SolveResult(self.iteration, loss, cur_terms, self.converged, stopped, self.history)
+        if not self.stop_reason and self.iteration >= self.max_iterations:
+            self.stop_reason = "max_iterations"  # max_iterations=0, or a resumed run already at its cap
+        return SolveResult(self.iteration, loss, cur_terms, self.converged, stopped, self.history,
+                           self.stop_reason)
 
 
 class JointOptimizer:
@@ -239,6 +277,7 @@ class JointOptimizer:
         self.lbfgs_history, self.lbfgs_max_eval = lbfgs_history, lbfgs_max_eval
         self.iteration = 0
         self.converged = False
+        self.stop_reason = ""
         self.history: list = []
         self._opt = None
         self._pending_opt_state = None
@@ -363,4 +402,8 @@ class JointOptimizer:
                 for p, b in zip(params, self.best if self.best is not None else last_good):
                     p.copy_(b)
                 total, terms, _ = problem.evaluate()
-        return SolveResult(self.iteration, float(total), _as_floats(terms), self.converged, stopped, self.history)
+        # A joint optimizer has no temporal iteration to fail; its "converged" is the plateau rule above.
+        self.stop_reason = ("nonfinite" if stopped else "converged" if self.converged else
+                            "max_iterations" if self.iteration >= self.max_iterations else "")
+        return SolveResult(self.iteration, float(total), _as_floats(terms), self.converged, stopped, self.history,
+                           self.stop_reason)

@@ -9,4 +9,6 @@ step_size: 0.5
 normalized: true
 shrink: 0.5
 max_trials: 8
-tol: 1.0e-3
+# Runs to convergence (report §5.3: a temporal iteration in which no control step finds a sufficient decrease) or
+# max_iterations; early_stop_rel_tol (e.g. 1.0e-3) also stops when an iteration lowers the loss by less than that.
+early_stop_rel_tol: null
