@@ -3,18 +3,21 @@
     python3 scripts/make_gallery.py                 # run every experiment at its documented size, then picture it
     python3 scripts/make_gallery.py --reuse         # picture finished runs under --runs (run only missing ones)
     python3 scripts/make_gallery.py --only fig3_expand fig6_heart_chain
+    python3 scripts/make_gallery.py --jobs 3        # run three experiments at a time (each times its own command)
 
 Each experiment runs as its documented command (``python3 -m mpmtorch.app.morph experiment=<name>``, or
 ``mpmtorch.app.simulate simulate_experiment=<name>``) plus ``output_root=<runs> overwrite=true
-logging.tensorboard=false logging.progress=false``. Writes, per experiment, ``docs/gallery/<name>.png`` (initial |
-target | result; a chained run shows every stage) and for animated ones ``<name>_frames.png`` (a strip of frames),
-then ``docs/gallery/metrics.json`` and ``docs/gallery/README.md`` (a table of pictures, commands and measured
-metrics).
+logging.tensorboard=false logging.progress=false logging.render_px=512``. Writes, per experiment,
+``docs/gallery/<name>.png`` (initial | target | result, each ``PANEL_PX`` wide, in the views the experiment's
+``logging.render`` names; a chained run shows every stage), ``<name>_frames.png`` for animated ones (a strip of
+frames), the run's animation as ``<name>.gif`` and ``<name>.mp4`` (each at most ``MAX_ANIMATION_BYTES``), then
+``docs/gallery/metrics.json`` and ``docs/gallery/README.md`` (a table of pictures, commands and measured metrics).
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import math
 import os
@@ -37,9 +40,12 @@ from mpmtorch.app.pictures import PictureContext
 from mpmtorch.shapes.pointcloud_io import load_particles
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PANEL_PX = 128  # pixels per picture side: 4 per cell on the 32-cell grid
+PANEL_PX = 512  # pixels per picture side: 16 per cell on the 32-cell grid
 STRIP_FRAMES = 6
-RUN_OVERRIDES = ["overwrite=true", "logging.tensorboard=false", "logging.progress=false"]
+STRIP_PX = 256  # pixels per frame of a strip
+MAX_ANIMATION_BYTES = 3 * 2**20
+RUN_OVERRIDES = ["overwrite=true", "logging.tensorboard=false", "logging.progress=false",
+                 f"logging.render_px={PANEL_PX}"]
 
 
 @dataclass
@@ -55,19 +61,28 @@ EXPERIMENTS = [
                "mass tears in two and ejects the excess (penalty grid)", strip=True),
     Experiment("fig2_set_F", "simulate", "F set to [[0.8, 0], [0.2, 0.8]]: the disk relaxes to its new rest shape",
                strip=True),
-    Experiment("fig3_expand", "morph", "position loss: a disk expands to 1.4x, no gravity"),
-    Experiment("fig3_jump", "morph", "position loss: a disk on the floor jumps 0.2 up under gravity", strip=True),
-    Experiment("fig4_genus2_to_4", "morph", "genus 2 -> genus 4 (grid-mass loss, equal areas)"),
+    Experiment("fig3_expand", "morph", "position loss: a disk expands to 1.4x, no gravity; red: each particle's F "
+               "ellipse, green: its target point", strip=True),
+    Experiment("fig3_jump", "morph", "position loss: a disk on the floor jumps 0.2 up under gravity; red: F "
+               "ellipses, green: target points", strip=True),
+    Experiment("fig4_genus2_to_4", "morph", "genus 2 -> genus 4 (grid-mass loss, equal areas; the target's holes "
+               "open, white)"),
     Experiment("fig4_genus1_to_4", "morph", "genus 1 -> genus 4"),
     Experiment("fig4_genus2_to_0", "morph", "genus 2 -> genus 0 (the holes close)"),
-    Experiment("fig5_star_unconverged", "morph", "genus 4 -> star, 3 iterations"),
-    Experiment("fig5_star_converged", "morph", "genus 4 -> star, 30 iterations"),
-    Experiment("fig6_heart_chain", "morph", "a heart breaks apart over three chained optimizations", strip=True),
-    Experiment("fig7_star_no_penalty", "morph", "disk (1.65x the star's mass) -> star, penalty grid off: the excess "
-               "spreads thin around the star"),
+    Experiment("fig5_star_unconverged", "morph", "genus 4 -> star, stopped after 3 iterations"),
+    Experiment("fig5_star_converged", "morph", "genus 4 -> star, run to convergence (report §5.3: an iteration with "
+               "no sufficient decrease): a sharper star, more but thinner ejected mass"),
+    Experiment("fig6_heart_chain", "morph", "three chained optimizations toward the same split heart, each to "
+               "convergence: too short, breaks apart, sustains", strip=True),
+    Experiment("fig7_star_no_penalty", "morph", "genus-4 body (1.65x the star's mass) -> star, penalty grid off: the "
+               "excess spreads thin around the star"),
     Experiment("fig7_star_penalty", "morph", "the same with the penalty grid on (x10): the excess is packed into the "
                "star"),
 ]
+
+
+LONGEST_FIRST = ["fig6_heart_chain", "fig4_genus2_to_4", "fig5_star_converged", "fig4_genus1_to_4",
+                 "fig4_genus2_to_0", "fig3_jump", "fig1_topology"]
 
 
 def command(exp: Experiment) -> list[str]:
@@ -75,23 +90,32 @@ def command(exp: Experiment) -> list[str]:
     return ["python3", "-m", f"mpmtorch.app.{exp.app}", f"{group}={exp.name}"]
 
 
-def run(exp: Experiment, runs: str) -> float:
+def run(exp: Experiment, runs: str):
+    """The command's wall time in seconds, or None (and a message) if it failed."""
     cmd = [sys.executable] + command(exp)[1:] + [f"output_root={runs}"] + RUN_OVERRIDES
+    print(f"make_gallery: running {exp.name}", flush=True)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=REPO)
+    done = subprocess.run(cmd, cwd=REPO)
+    if done.returncode != 0:
+        print(f"make_gallery: {exp.name} failed (exit {done.returncode}); its row keeps its earlier entry", flush=True)
+        return None
     return time.perf_counter() - t0
 
 
 # --------------------------------------------------------------------------------------------------- pictures
 
 
-def _stage_region(cfg, stage: int) -> shp.Shape:
+def _stage_target(cfg, stage: int):
     target = cfg.target
     if stage >= 2 and len(cfg.chain_targets) >= stage - 1:
         target = OmegaConf.to_container(cfg.target, resolve=True)
         target["region"] = OmegaConf.to_container(OmegaConf.merge(target["region"], cfg.chain_targets[stage - 2]))
         target = OmegaConf.create(target)
-    return build.target_region(target)
+    return target
+
+
+def _stage_region(cfg, stage: int) -> shp.Shape:
+    return build.target_region(_stage_target(cfg, stage))
 
 
 def _gif_frames(path: str) -> list[np.ndarray]:
@@ -124,20 +148,58 @@ def _rest_shape(body: shp.Shape, F: np.ndarray, c) -> shp.Shape:
     return shp.Shape(inside, (0.0, 0.0), 2.0, (c[0] - r, c[1] - r, c[0] + r, c[1] + r), name="rest shape")
 
 
+def _copy_animation(run_dir: str, out_dir: str, name: str) -> dict:
+    """The run's animation as <name>.gif and <name>.mp4, each re-encoded with fewer frames if over the limit."""
+    from mpmtorch.pictures import animation
+
+    files = {}
+    gif, mp4 = os.path.join(run_dir, "animation.gif"), os.path.join(run_dir, "animation.mp4")
+    if not os.path.exists(gif):
+        return files
+    frames = _gif_frames(gif)
+    fps = float(OmegaConf.load(os.path.join(run_dir, "config_resolved.yaml")).logging.fps)
+    for ext, src, write in (("gif", gif, animation.write_gif), ("mp4", mp4, animation.write_mp4)):
+        dst = os.path.join(out_dir, f"{name}.{ext}")
+        if ext == "mp4" and not os.path.exists(src):
+            if animation.mp4_available() is None:
+                continue
+            write(dst, frames, fps=fps)
+        else:
+            with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+                f_out.write(f_in.read())
+        keep, size = frames, None
+        while os.path.getsize(dst) > MAX_ANIMATION_BYTES:  # every other frame, then half the size
+            if len(keep) > 20:
+                keep, fps_now = keep[::2], fps / 2
+            else:
+                h, w = keep[0].shape[:2]
+                size, fps_now = (w // 2, h // 2) if size is None else (size[0] // 2, size[1] // 2), fps
+            write(dst, keep, fps=min(fps_now, animation.MAX_GIF_FPS), size=size)
+        files[ext] = f"{name}.{ext}"
+    return files
+
+
 def picture_morph(exp: Experiment, run_dir: str, out_dir: str) -> dict:
     cfg = OmegaConf.load(os.path.join(run_dir, "config_resolved.yaml"))
     grid = build.make_grid(cfg.sim)
     initial = load_particles(os.path.join(run_dir, "initial.npz")).particles
     chain = int(cfg.chain)
-    ctx = [PictureContext(grid, _stage_region(cfg, s), PANEL_PX, rest_density=float(cfg.scene.density))
-           for s in range(1, chain + 1)]
-    images, labels = [ctx[0].mass_frame(initial.x, initial.mass)], ["initial"]
+    kinds = list(cfg.logging.render)
+    ctx = []
+    for s in range(1, chain + 1):
+        tx, _, region = build.make_target_points(_stage_target(cfg, s), grid, torch.float64, int(cfg.seed),
+                                                 body=initial)
+        ctx.append(PictureContext(grid, region, PANEL_PX, rest_density=float(cfg.scene.density), render_kinds=kinds,
+                                  target_x=tx))
+    suffix = (lambda k: "") if len(kinds) == 1 else (lambda k: f" ({k})")  # noqa: E731
+    images = ctx[0].views(initial.x, initial.mass, initial.F)
+    labels = [f"initial{suffix(k)}" for k in kinds]
     for s in range(1, chain + 1):
         name = "final.npz" if s == chain else f"final_stage{s}.npz"
         final = load_particles(os.path.join(run_dir, name)).particles
         tag = f" {s}" if chain > 1 else ""
-        images += [ctx[s - 1].target_frame(), ctx[s - 1].mass_frame(final.x, final.mass)]
-        labels += [f"target{tag}", f"result{tag}"]
+        images += [ctx[s - 1].target_frame()] + ctx[s - 1].views(final.x, final.mass, final.F)
+        labels += [f"target{tag}"] + [f"result{tag}{suffix(k)}" for k in kinds]
     files = {"panel": f"{exp.name}.png"}
     _save(render.panel(images, labels), os.path.join(out_dir, files["panel"]))
     gif = os.path.join(run_dir, "animation.gif")
@@ -154,12 +216,16 @@ def picture_morph(exp: Experiment, run_dir: str, out_dir: str) -> dict:
             labels = ["start"] + [f"stage {s + 1}, step {min(k * every, steps)}" for s in range(chain)
                                   for k in (per // 2, per - 1)]
         files["strip"] = f"{exp.name}_frames.png"
-        _save(render.panel(picked, labels), os.path.join(out_dir, files["strip"]))
+        _save(render.panel(picked, labels, height=STRIP_PX),
+              os.path.join(out_dir, files["strip"]))
+    files.update(_copy_animation(run_dir, out_dir, exp.name))
     m = json.load(open(os.path.join(run_dir, "metrics.json")))
-    out = {k: m.get(k) for k in ("initial_loss", "loss", "iou", "ejected_mass_fraction", "mass_outside_target",
-                                 "chamfer", "iterations", "converged", "n_particles", "wall_time_s", "threads")}
+    out = {k: m.get(k) for k in ("initial_loss", "loss", "iou", "ejected_mass_fraction", "ejected_density",
+                                 "edge_width_cells", "mass_outside_target", "chamfer", "iterations", "converged",
+                                 "stop_reason", "n_particles", "wall_time_s", "threads")}
     if chain > 1:
-        out["stages"] = [{k: s.get(k) for k in ("initial_loss", "loss", "iou", "ejected_mass_fraction", "iterations")}
+        out["stages"] = [{k: s.get(k) for k in ("initial_loss", "loss", "iou", "ejected_mass_fraction",
+                                                 "ejected_density", "edge_width_cells", "iterations", "stop_reason")}
                          for s in m["stages"]]
     return {"files": files, "metrics": out}
 
@@ -180,7 +246,9 @@ def picture_simulate(exp: Experiment, run_dir: str, out_dir: str) -> dict:
     frames, idx = _pick(list(fr["x"]), STRIP_FRAMES)
     pics = [ctx.mass_frame(torch.from_numpy(x), initial.mass) for x in frames]
     files["strip"] = f"{exp.name}_frames.png"
-    _save(render.panel(pics, [f"step {int(fr['steps'][i])}" for i in idx]), os.path.join(out_dir, files["strip"]))
+    _save(render.panel(pics, [f"step {int(fr['steps'][i])}" for i in idx], height=STRIP_PX),
+          os.path.join(out_dir, files["strip"]))
+    files.update(_copy_animation(run_dir, out_dir, exp.name))
     m = json.load(open(os.path.join(run_dir, "metrics.json")))
     fm = ctx.shape_metrics(final.x, final.mass, shp.sample_points(rest, grid.dx, ppc=4))
     # Each particle's predicted rest position, x0 -> c + (F F^T)^(-1/2) (x0 - c) about the centre of mass.
@@ -220,37 +288,62 @@ def _threads(entries: dict) -> str:
     return "/".join(str(c) for c in counts) or "?"
 
 
+def _jobs(entries: dict) -> str:
+    counts = sorted({e.get("jobs") or 1 for e in entries.values()})
+    return "/".join(str(c) for c in counts)
+
+
+def _stop(m: dict) -> str:
+    if "stages" in m:
+        return "<br>".join(f"{st.get('iterations')}, {st.get('stop_reason') or '?'}" for st in m["stages"])
+    if "stop_reason" in m:
+        return f"{m.get('iterations')}, {m.get('stop_reason') or '?'}"
+    return f"{m.get('steps')} steps"
+
+
 def write_readme(entries: dict, out_dir: str) -> None:
     lines = [
         "# Gallery: the report's scenes",
         "",
-        "Regenerate everything here (runs every experiment, then pictures it; about "
-        f"{math.ceil(sum(e['command_wall_s'] or 0 for e in entries.values()) / 60)} minutes on the machine below):",
+        "Regenerate everything here (runs every experiment, then pictures it; the commands' wall times below add up "
+        f"to {math.ceil(sum(e['command_wall_s'] or 0 for e in entries.values()) / 60)} minutes, run "
+        f"{_jobs(entries)} at a time on the machine below):",
         "",
-        "    python3 scripts/make_gallery.py",
+        "    python3 scripts/make_gallery.py --jobs 3",
         "",
-        f"Machine: {machine()}, {_threads(entries)} torch threads, the cores shared with other work (times vary "
-        "by about 2x). Every run: 32-cell grid, float64 (morphs: Algorithm 1); each command as listed, plus "
-        "`output_root=outputs/gallery overwrite=true logging.tensorboard=false logging.progress=false`. Each "
-        "experiment's YAML (mpmtorch/configs/experiment/, simulate_experiment/) names its full-quality knob.",
+        f"Machine: {machine()}, {_threads(entries)} torch threads, the 2 cores shared with about 8 other jobs while "
+        "these were measured (load average ~20: times are 3-10x those of an idle machine). Every run: 32-cell grid, "
+        "float64 (morphs: Algorithm 1); each command as listed, plus `output_root=outputs/gallery overwrite=true "
+        f"logging.tensorboard=false logging.progress=false logging.render_px={PANEL_PX}`. Each experiment's YAML "
+        "(mpmtorch/configs/experiment/, simulate_experiment/) names its full-quality knob. Each scene's animation: "
+        "`<name>.gif` and `<name>.mp4` here.",
         "",
-        "Pictures are mass renderings (white: empty, blue < 0.3, green < 0.8, red >= 0.8 of the rest density); the "
-        "target is black. **IoU**: the result's mask (rendered density >= 0.5 of the *rest* density) against the "
+        "Mass renderings: white empty, blue < 0.3, green < 0.8, red >= 0.8 of the rest density; the target is black. "
+        "Ellipse and point views (fig3): each particle red (as the ellipse its F makes of a circle), its target "
+        "point green. **IoU**: the result's mask (rendered density >= 0.5 of the *rest* density) against the "
         "target, so a body that ends expanded (fig3_expand, fig2) or packed denser than at rest (fig7_star_penalty) "
         "scores lower than its outline deserves; **ejected**: the fraction of the mass whose particles lie outside "
-        "the target shape; **outside**: the fraction of the grid mass on nodes where the target is empty (grid-mass "
-        "runs). Losses are in each run's own units (the penalty grid weighs empty nodes 10x): compare within a row. "
-        "Wall time: the whole command, start-up and pictures included (optimization alone: metrics.json).",
+        "the target shape, and **ej. density** the mass-weighted mean density at those particles (over the rest "
+        "density: low when the ejected mass is spread thin); **edge**: the width, in cells, of the band near the "
+        "target's boundary where the density is between 0.1 and 0.9 of the rest density (area over boundary "
+        "length: smaller is a sharper outline); **outside**: the fraction of the grid mass on nodes where the "
+        "target is empty (grid-mass runs). **stop**: iterations and the rule that ended the run: `converged` (the "
+        "report's §5.3: a whole temporal iteration with no sufficient decrease), `max_iterations`, `early_stop`. "
+        "Losses are in each run's own units: compare within a row. Wall time: the whole command, start-up and "
+        "pictures included (optimization alone: metrics.json).",
         "",
-        "| picture | experiment and command | loss (initial -> final) | IoU | ejected | outside | iterations "
-        "| wall s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| picture | experiment and command | loss (initial -> final) | IoU | ejected | ej. density | edge | outside "
+        "| stop | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, e in entries.items():
         m = e["metrics"]
         pics = f"![{name}]({e['files']['panel']})"
         if "strip" in e["files"]:
             pics += f"<br>![{name} frames]({e['files']['strip']})"
+        anim = " ".join(f"[{ext}]({e['files'][ext]})" for ext in ("gif", "mp4") if ext in e["files"])
+        if anim:
+            pics += f"<br>animation: {anim}"
         if "stages" in m:
             loss = "<br>".join(f"stage {i + 1}: {_fmt(st['initial_loss'])} -> {_fmt(st['loss'])}"
                                for i, st in enumerate(m["stages"]))
@@ -258,9 +351,9 @@ def write_readme(entries: dict, out_dir: str) -> None:
             loss = f"{_fmt(m['initial_loss'])} -> {_fmt(m['loss'])}"
         else:
             loss = f"rms distance to the predicted rest shape: {_fmt(m['rms_to_rest'] / m['dx'])} dx"
-        iters = m.get("iterations", f"{m.get('steps')} steps")
         lines.append(f"| {pics} | **{name}**: {e['caption']}<br>`{e['command']}` | {loss} | {_fmt(m.get('iou'))} | "
-                     f"{_fmt(m.get('ejected_mass_fraction'))} | {_fmt(m.get('mass_outside_target'))} | {iters} | "
+                     f"{_fmt(m.get('ejected_mass_fraction'))} | {_fmt(m.get('ejected_density'))} | "
+                     f"{_fmt(m.get('edge_width_cells'))} | {_fmt(m.get('mass_outside_target'))} | {_stop(m)} | "
                      f"{_fmt(e['command_wall_s'])} |")
     with open(os.path.join(out_dir, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -272,6 +365,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=os.path.join(REPO, "docs", "gallery"), help="where the pictures go")
     ap.add_argument("--reuse", action="store_true", help="reuse finished runs (a metrics.json) under --runs")
     ap.add_argument("--only", nargs="*", help="experiment names (default: all)")
+    ap.add_argument("--jobs", type=int, default=1, help="experiments run at a time (default 1)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     known = {e.name: e for e in EXPERIMENTS}
@@ -281,19 +375,24 @@ def main(argv=None) -> None:
     metrics_path = os.path.join(args.out, "metrics.json")
     # Earlier entries keep their measured command times when their runs are reused or not rerun.
     entries = json.load(open(metrics_path)) if (args.only or args.reuse) and os.path.exists(metrics_path) else {}
-    for exp in EXPERIMENTS:
-        if args.only and exp.name not in args.only:
-            continue
+    chosen = [e for e in EXPERIMENTS if not args.only or e.name in args.only]
+    todo = [e for e in chosen if not (args.reuse and os.path.exists(os.path.join(args.runs, e.name, "metrics.json")))]
+    # The longest runs first, so that parallel jobs end together.
+    todo.sort(key=lambda e: LONGEST_FIRST.index(e.name) if e.name in LONGEST_FIRST else len(LONGEST_FIRST))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        walls = dict(zip([e.name for e in todo], pool.map(lambda e: run(e, args.runs), todo)))
+    for exp in chosen:
         run_dir = os.path.join(args.runs, exp.name)
-        wall = None
-        if not (args.reuse and os.path.exists(os.path.join(run_dir, "metrics.json"))):
-            print(f"make_gallery: running {exp.name}", flush=True)
-            wall = run(exp, args.runs)
+        wall = walls.get(exp.name)
+        if not os.path.exists(os.path.join(run_dir, "metrics.json")):
+            print(f"make_gallery: {exp.name}: no finished run in {run_dir}; skipped", flush=True)
+            continue
         picture = picture_morph if exp.app == "morph" else picture_simulate
         entry = picture(exp, run_dir, args.out)
         old = entries.get(exp.name, {})
         entry.update({"caption": exp.caption, "command": " ".join(command(exp)),
-                      "command_wall_s": wall if wall is not None else old.get("command_wall_s"), "machine": machine()})
+                      "command_wall_s": wall if wall is not None else old.get("command_wall_s"), "machine": machine(),
+                      "jobs": max(1, args.jobs) if wall is not None else old.get("jobs")})
         entries[exp.name] = entry
         print(f"make_gallery: {exp.name}: {json.dumps(entry['metrics'])}", flush=True)
     entries = {e.name: entries[e.name] for e in EXPERIMENTS if e.name in entries}

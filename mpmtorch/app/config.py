@@ -325,6 +325,10 @@ class LoggingConfig:
     fps: int = 20
     frames_every: int = 2
     render_px: int = 128
+    # Views of every frame (animation, TensorBoard images), side by side: mass | points | ellipses
+    # (mpmtorch.app.pictures.RENDER_KINDS).
+    render: List[str] = field(default_factory=lambda: ["mass"])
+    mp4: bool = True  # also write animation.mp4 where imageio-ffmpeg or moviepy<2 is installed
     progress: bool = True
 
 
@@ -457,6 +461,9 @@ def validate_common(cfg) -> None:
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")
     _check(16 <= lg.render_px <= 2048, "logging.render_px", "must be in [16, 2048]")
+    kinds = ("mass", "points", "ellipses")  # mpmtorch.app.pictures.RENDER_KINDS
+    _check(len(lg.render) >= 1 and all(k in kinds for k in lg.render), "logging.render",
+           f"each entry must be one of {list(kinds)} (several at once are drawn side by side), got {list(lg.render)}")
 
 
 def chain_target(region, override, key: str):

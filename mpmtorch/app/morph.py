@@ -94,7 +94,8 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
         "loss": stages[-1]["loss"],
         "loss_terms": stages[-1]["loss_terms"],
         "initial_loss": stages[0]["initial_loss"],
-        **{k: stages[-1][k] for k in ("iou", "ejected_mass_fraction", "mass_outside_target", "chamfer")
+        **{k: stages[-1][k] for k in ("iou", "ejected_mass_fraction", "mass_outside_target", "chamfer",
+                                      "ejected_density", "edge_width_cells")
            if k in stages[-1]},
         "n_particles": particles.n,
         "dt": stages[-1]["dt"],
@@ -102,7 +103,8 @@ def run_morph(cfg: DictConfig, out_dir: str) -> dict:
     }
     write_json(os.path.join(out_dir, "metrics.json"), metrics)
     save_state(os.path.join(out_dir, "final.npz"), particles, particles.initial_state())
-    pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps)
+    pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps,
+                             mp4=cfg.logging.mp4)
     tb.hparams(_hparams(cfg), {k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     tb.close()
     return metrics
@@ -144,7 +146,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         solver.load_state_dict(data["solver"])
         done = bool(data["extra"].get("done", False))
     pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
-                                           rest_density=float(cfg.scene.density))
+                                           rest_density=float(cfg.scene.density), render_kinds=cfg.logging.render,
+                                           target_x=target_x)
     with torch.no_grad():
         initial_total, initial_terms, _ = problem.evaluate()
     initial_loss = float(initial_total)
@@ -167,7 +170,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
             if gm is not None:
                 values["shape/mass_outside_target"] = gm.mass_outside_target(final)
             if rec.iteration % cfg.logging.image_every == 0:
-                tb.image("frames/final_vs_target", step, pictures_ctx.final_vs_target(final.x, particles.mass))
+                tb.image("frames/final_vs_target", step,
+                         pictures_ctx.final_vs_target(final.x, particles.mass, final.F))
         tb.scalars(step, values)
         save_checkpoint(ckpt_path, fp, problem.controls, solver.state_dict(), {"done": False})
         if progress is not None:
@@ -182,13 +186,14 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         progress.close()
     # The animation of the returned controls (the best iterate: solvers never accept an increase for Algorithm 1;
     # for joint optimizers the last iterate is returned and recorded).
+    recorder = pictures.FrameRecorder(int(cfg.logging.frames_every), steps, particles.initial_state())
     with torch.no_grad():
-        r = sim.rollout(particles, steps, problem.controls, record_every=int(cfg.logging.frames_every))
+        r = sim.rollout(particles, steps, problem.controls, on_step=recorder)
         total, terms = loss(r.final)
-    frames = [pictures_ctx.mass_frame(x, particles.mass) for x in r.frames]
+    frames = [pictures_ctx.frame(x, particles.mass, F) for x, F in recorder.frames]
     tb.video("animation/best", iter_offset + solver.iteration, pictures.stack_frames(frames), cfg.logging.fps)
     tb.image("frames/final_vs_target", iter_offset + solver.iteration,
-             pictures_ctx.final_vs_target(r.final.x, particles.mass))
+             pictures_ctx.final_vs_target(r.final.x, particles.mass, r.final.F))
     save_controls(os.path.join(out_dir, "controls.pt" if stage == int(cfg.chain) else f"controls_stage{stage}.pt"),
                   problem.controls)
     if stage < int(cfg.chain):

@@ -230,7 +230,7 @@ def render_points(x, F=None, *, extent: Optional[Sequence[float]] = None, width:
                   radius: Optional[float] = None, values=None, vmin: Optional[float] = None,
                   vmax: Optional[float] = None, color: Color = POINT_COLOR, background: Color = BACKGROUND,
                   target_mask=None, target_points=None, target_color: Color = TARGET_COLOR,
-                  target_alpha: float = TARGET_ALPHA):
+                  target_alpha: float = TARGET_ALPHA, target_radius: Optional[float] = None):
     """Each particle as the ellipse its F makes of a circle of ``radius``: ``x_p + F_p r (cos t, sin t)``.
 
     Args:
@@ -241,7 +241,7 @@ def render_points(x, F=None, *, extent: Optional[Sequence[float]] = None, width:
         values: optional scalars [N] coloured by :func:`scalar_to_rgb` (vmin, vmax) instead of ``color``.
         target_mask: optional bool [H', W'] mask over the same extent (resized to the picture if needed), or
         target_points: optional [M, 2] positions; either is drawn over the particles in ``target_color`` with
-        opacity ``target_alpha``.
+        opacity ``target_alpha``; target points as dots of ``target_radius`` (world units; default ``radius``).
     Returns: an RGB ``PIL.Image`` (y up).
     """
     from PIL import Image, ImageDraw
@@ -303,7 +303,7 @@ def render_points(x, F=None, *, extent: Optional[Sequence[float]] = None, width:
         overlay.paste(Image.new("RGBA", (W, H), rgba), (0, 0), mimg)
     if tp is not None:
         od = ImageDraw.Draw(overlay)
-        r = max(radius * scale, 0.5)
+        r = max((radius if target_radius is None else target_radius) * scale, 0.5)
         for qx, qy in zip(((tp[:, 0] - xmin) * scale - 0.5).tolist(), ((ymax - tp[:, 1]) * scale - 0.5).tolist()):
             od.ellipse([qx - r, qy - r, qx + r, qy + r], fill=rgba)
     return Image.alpha_composite(img.convert("RGBA"), overlay).convert("RGB")

@@ -9,4 +9,7 @@ defaults:
   - override /optim: algorithm1
 target:
   scale: 1.4
+logging:
+  # The report's Fig. 3 pictures: each particle the ellipse of its F (red) with its target point (green).
+  render: [ellipses, mass]
 run_name: fig3_expand

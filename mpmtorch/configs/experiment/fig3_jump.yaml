@@ -16,4 +16,7 @@ target:
 sim:
   gravity: [0.0, -9.8]
   steps: 150
+logging:
+  # The report's Fig. 3 pictures: each particle the ellipse of its F (red) with its target point (green).
+  render: [ellipses, mass]
 run_name: fig3_jump

@@ -1,8 +1,9 @@
 # @package _global_
 # python3 -m mpmtorch.app.morph experiment=fig6_heart_chain
-# Report Fig. 6 / §5.4: a heart breaks apart over three chained optimizations, each starting from the previous
-# final state, its halves further apart each time (target.region, then chain_targets[0], chain_targets[1]).
-# full quality: sim=medium optim.max_iterations=50 (per stage)
+# Report Fig. 6 / §5.4, extending an animation: three chained optimizations toward the SAME target (a heart split in
+# two halves 0.2 apart), each from the previous one's final state and each run to convergence (§5.3). One horizon is
+# too short to get there, the second breaks the heart apart, the third sustains the split shape.
+# full quality: sim=medium optim.max_trials=8 optim.max_iterations=1000
 defaults:
   - override /scene: heart
   - override /target: heart
@@ -10,12 +11,10 @@ defaults:
   - override /optim: algorithm1
 target:
   region:
-    split_gap: 0.06
+    split_gap: 0.2
 chain: 3
-chain_targets:
-  - split_gap: 0.13
-  - split_gap: 0.2
 optim:
-  max_iterations: 15  # per stage
+  max_trials: 4
+  max_iterations: 150  # per stage, a cap that convergence reaches first
   step_size: 1.0
 run_name: fig6_heart_chain
