@@ -301,10 +301,10 @@ def _stop(m: dict) -> str:
     return f"{m.get('steps')} steps"
 
 
-def write_readme(entries: dict, out_dir: str) -> None:
+def table_lines(entries: dict, prefix: str = "") -> list[str]:
+    """The gallery's explanation and table; ``prefix`` goes before every picture path (``docs/gallery/`` for the
+    top README)."""
     lines = [
-        "# Gallery: the report's scenes",
-        "",
         "Regenerate everything here (runs every experiment, then pictures it; the commands' wall times below add up "
         f"to {math.ceil(sum(e['command_wall_s'] or 0 for e in entries.values()) / 60)} minutes, run "
         f"{_jobs(entries)} at a time on the machine below):",
@@ -338,10 +338,10 @@ def write_readme(entries: dict, out_dir: str) -> None:
     ]
     for name, e in entries.items():
         m = e["metrics"]
-        pics = f"![{name}]({e['files']['panel']})"
+        pics = f"![{name}]({prefix}{e['files']['panel']})"
         if "strip" in e["files"]:
-            pics += f"<br>![{name} frames]({e['files']['strip']})"
-        anim = " ".join(f"[{ext}]({e['files'][ext]})" for ext in ("gif", "mp4") if ext in e["files"])
+            pics += f"<br>![{name} frames]({prefix}{e['files']['strip']})"
+        anim = " ".join(f"[{ext}]({prefix}{e['files'][ext]})" for ext in ("gif", "mp4") if ext in e["files"])
         if anim:
             pics += f"<br>animation: {anim}"
         if "stages" in m:
@@ -355,8 +355,35 @@ def write_readme(entries: dict, out_dir: str) -> None:
                      f"{_fmt(m.get('ejected_mass_fraction'))} | {_fmt(m.get('ejected_density'))} | "
                      f"{_fmt(m.get('edge_width_cells'))} | {_fmt(m.get('mass_outside_target'))} | {_stop(m)} | "
                      f"{_fmt(e['command_wall_s'])} |")
+    return lines
+
+
+def write_readme(entries: dict, out_dir: str) -> None:
     with open(os.path.join(out_dir, "README.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+        f.write("\n".join(["# Gallery: the report's scenes", ""] + table_lines(entries)) + "\n")
+
+
+TOP_SECTION = "## Gallery: the report's scenes"
+
+
+def update_top_readme(entries: dict, out_dir: str) -> None:
+    """Replace the gallery section of the repository's README.md (up to the next section) with the same table."""
+    path = os.path.join(REPO, "README.md")
+    if os.path.abspath(out_dir) != os.path.join(REPO, "docs", "gallery") or not os.path.exists(path):
+        return
+    text = open(path).read()
+    start = text.find(TOP_SECTION)
+    if start < 0:
+        return
+    end = text.find("\n## ", start + len(TOP_SECTION))
+    end = len(text) if end < 0 else end + 1
+    intro = ["Each scene is a named Hydra experiment (`mpmtorch/configs/experiment/fig*.yaml`, "
+             "`mpmtorch/configs/simulate_experiment/fig2_set_F.yaml`); its YAML names the knob for the full-quality "
+             "version. This section and docs/gallery/ are written by `scripts/make_gallery.py` (`--reuse` pictures "
+             "existing runs under outputs/gallery).", ""]
+    body = "\n".join([TOP_SECTION, ""] + intro + table_lines(entries, "docs/gallery/")) + "\n\n"
+    with open(path, "w") as f:
+        f.write(text[:start] + body + text[end:])
 
 
 def main(argv=None) -> None:
@@ -399,6 +426,7 @@ def main(argv=None) -> None:
     with open(metrics_path, "w") as f:
         json.dump(entries, f, indent=2)
     write_readme(entries, args.out)
+    update_top_readme(entries, args.out)
 
 
 if __name__ == "__main__":

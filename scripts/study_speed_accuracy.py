@@ -192,7 +192,7 @@ def run_setting(setting, repeats: int, runs_dir: str, base_cpu: dict, score, pai
         "n_particles": m0["n_particles"], "n_cells": int(cfg.sim.n_cells), "steps": int(cfg.sim.steps),
         "dt": m0["dt"], "ppc": float(cfg.scene.ppc), "order": int(cfg.sim.order), "dtype": cfg.sim.dtype,
         "stride": int(cfg.control.stride), "n_controls": len(range(0, int(cfg.sim.steps), int(cfg.control.stride))),
-        "optim": cfg.optim.algorithm, "max_iterations": int(cfg.optim.max_iterations), "tol": float(cfg.optim.tol),
+        "optim": cfg.optim.algorithm, "max_iterations": int(cfg.optim.max_iterations), "tol": _tol(cfg.optim),
         "iterations": m0["iterations"], "converged": m0["converged"],
         "wall_time_s": statistics.median(times), "wall_time_min_s": min(times), "wall_time_max_s": max(times),
         "cpu_s": proc["cpu_per_run_s"],
@@ -225,6 +225,13 @@ CSV_COLUMNS = ["name", "axis", "overrides", "n_particles", "n_cells", "steps", "
                "peak_rss_mb", "rss_above_import_mb", "initial_loss", "loss", "iou", "ejected_mass_fraction",
                "ref_loss", "ref_iou", "ref_ejected", "rejected_nonfinite", "repeats_agree", "pareto", "command",
                "error"]
+
+
+def _tol(optim) -> float:
+    """The relative-decrease stop of a run (Algorithm 1: early_stop_rel_tol, old name tol; 0 when off)."""
+    v = optim.get("early_stop_rel_tol")
+    v = optim.get("tol") if v is None else v
+    return float(v or 0.0)
 
 
 def _fmt(v, digits=3):
