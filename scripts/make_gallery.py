@@ -296,8 +296,8 @@ def _jobs(entries: dict) -> str:
 def _stop(m: dict) -> str:
     if "stages" in m:
         return "<br>".join(f"{st.get('iterations')}, {st.get('stop_reason') or '?'}" for st in m["stages"])
-    if "stop_reason" in m:
-        return f"{m.get('iterations')}, {m.get('stop_reason') or '?'}"
+    if m.get("iterations") is not None:
+        return f"{m['iterations']}, {m.get('stop_reason') or '?'}"
     return f"{m.get('steps')} steps"
 
 
@@ -311,8 +311,10 @@ def table_lines(entries: dict, prefix: str = "") -> list[str]:
         "",
         "    python3 scripts/make_gallery.py --jobs 3",
         "",
-        f"Machine: {machine()}, {_threads(entries)} torch threads, the 2 cores shared with about 8 other jobs while "
-        "these were measured (load average ~20: times are 3-10x those of an idle machine). Every run: 32-cell grid, "
+        f"Machine: {machine()}, {_threads(entries)} torch threads. Times measured on a loaded machine: the 2 cores "
+        "were shared with other people's jobs (load average ~20) and with up to 6 of these runs at once, so they are "
+        "3-10x those of an idle machine and say little about speed; compare iterations instead. Every run: 32-cell "
+        "grid, "
         "float64 (morphs: Algorithm 1); each command as listed, plus `output_root=outputs/gallery overwrite=true "
         f"logging.tensorboard=false logging.progress=false logging.render_px={PANEL_PX}`. Each experiment's YAML "
         "(mpmtorch/configs/experiment/, simulate_experiment/) names its full-quality knob. Each scene's animation: "
@@ -330,7 +332,8 @@ def table_lines(entries: dict, prefix: str = "") -> list[str]:
         "target is empty (grid-mass runs). **stop**: iterations and the rule that ended the run: `converged` (the "
         "report's §5.3: a whole temporal iteration with no sufficient decrease), `max_iterations`, `early_stop`. "
         "Losses are in each run's own units: compare within a row. Wall time: the whole command, start-up and "
-        "pictures included (optimization alone: metrics.json).",
+        "pictures included; * marks the run's own time from its metrics.json (the run was made outside this "
+        "script's timer, with the same command and overrides).",
         "",
         "| picture | experiment and command | loss (initial -> final) | IoU | ejected | ej. density | edge | outside "
         "| stop | wall s |",
@@ -354,7 +357,7 @@ def table_lines(entries: dict, prefix: str = "") -> list[str]:
         lines.append(f"| {pics} | **{name}**: {e['caption']}<br>`{e['command']}` | {loss} | {_fmt(m.get('iou'))} | "
                      f"{_fmt(m.get('ejected_mass_fraction'))} | {_fmt(m.get('ejected_density'))} | "
                      f"{_fmt(m.get('edge_width_cells'))} | {_fmt(m.get('mass_outside_target'))} | {_stop(m)} | "
-                     f"{_fmt(e['command_wall_s'])} |")
+                     f"{_fmt(e['command_wall_s'])}{'*' if e.get('wall_source') == 'run' else ''} |")
     return lines
 
 
@@ -417,9 +420,13 @@ def main(argv=None) -> None:
         picture = picture_morph if exp.app == "morph" else picture_simulate
         entry = picture(exp, run_dir, args.out)
         old = entries.get(exp.name, {})
+        wall_source = "command" if wall is not None else old.get("wall_source", "command")
+        if wall is None and old.get("command_wall_s") is None:  # a run made outside this script: its own time
+            wall, wall_source = entry["metrics"].get("wall_time_s"), "run"
         entry.update({"caption": exp.caption, "command": " ".join(command(exp)),
                       "command_wall_s": wall if wall is not None else old.get("command_wall_s"), "machine": machine(),
-                      "jobs": max(1, args.jobs) if wall is not None else old.get("jobs")})
+                      "jobs": max(1, args.jobs) if walls.get(exp.name) is not None else old.get("jobs"),
+                      "wall_source": wall_source})
         entries[exp.name] = entry
         print(f"make_gallery: {exp.name}: {json.dumps(entry['metrics'])}", flush=True)
     entries = {e.name: entries[e.name] for e in EXPERIMENTS if e.name in entries}
