@@ -71,7 +71,8 @@ EXPERIMENTS = [
     Experiment("fig4_genus2_to_0", "morph", "genus 2 -> genus 0 (the holes close)"),
     Experiment("fig5_star_unconverged", "morph", "genus 4 -> star, stopped after 3 iterations"),
     Experiment("fig5_star_converged", "morph", "genus 4 -> star, run to convergence (report §5.3: an iteration with "
-               "no sufficient decrease): a sharper star, more but thinner ejected mass"),
+               "no sufficient decrease): a sharper star and thinner ejected mass (the report also sees more of it; "
+               "here less lies outside the star than in the unshaped 3-iteration result)"),
     Experiment("fig6_heart_chain", "morph", "three chained optimizations toward the same split heart, each to "
                "convergence: too short, breaks apart, sustains", strip=True),
     Experiment("fig7_star_no_penalty", "morph", "genus-4 body (1.65x the star's mass) -> star, penalty grid off: the "

@@ -4,7 +4,8 @@
 # temporal iteration finds no sufficient decrease at any control step (stop_reason: converged). The line search
 # tries 4 step sizes (0.5 down to 0.0625 of a normalized step): with the default 8 halvings, a 32-cell run still
 # found a decrease somewhere after 174 iterations (loss 8.2e-4, falling 0.1% per iteration), too long for here.
-# Compare fig5_star_unconverged (3 iterations): a sharper star, more but lower-density ejected mass.
+# Compare fig5_star_unconverged (3 iterations): measured, a sharper star (IoU 0.954 vs 0.749) and lower-density
+# ejected mass (0.42 vs 0.71 of the rest density), but less of it outside the star (3.5% vs 14.6%), unlike the report.
 # full quality: sim=medium optim.max_trials=8 optim.max_iterations=2000
 defaults:
   - override /scene: holes4
@@ -20,5 +21,5 @@ target:
     size: [0.7, 0.7]
 optim:
   max_trials: 4
-  max_iterations: 300  # a cap that convergence reaches first
+  max_iterations: 300  # a cap; measured: converged after 31 iterations (690 s on the loaded 2-core machine)
 run_name: fig5_star_converged

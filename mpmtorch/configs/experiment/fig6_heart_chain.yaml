@@ -15,6 +15,6 @@ target:
 chain: 3
 optim:
   max_trials: 4
-  max_iterations: 150  # per stage, a cap that convergence reaches first
+  max_iterations: 150  # per stage, a cap (measured: stage 1 converged after 34; stage 2 ran past 109)
   step_size: 1.0
 run_name: fig6_heart_chain
