@@ -15,6 +15,9 @@ target:
 chain: 3
 optim:
   max_trials: 4
-  max_iterations: 150  # per stage, a cap (measured: stage 1 converged after 34; stage 2 ran past 109)
+  max_iterations: 150  # per stage, a cap
+# Measured (loaded 2-core machine, 3284 s): stage 1 converged after 34 iterations (IoU 0.937); stage 2 starts from a
+# body still moving apart (loss 0.62) and hit the cap (150, IoU 0.872); stage 3 converged after 141 (IoU 0.873) and
+# holds the halves, with 15% of the mass scattered around them.
   step_size: 1.0
 run_name: fig6_heart_chain
