@@ -363,6 +363,10 @@ class Algorithm1Config(SolverConfig):
     shrink: float = 0.5
     max_trials: int = 8
     armijo: float = 1e-4
+    # Optional early stop, not convergence (which is a temporal iteration with no accepted step): stop when an
+    # iteration lowers the loss by less than this (relative). null: off, run to convergence or max_iterations.
+    early_stop_rel_tol: Optional[float] = None
+    tol: Optional[float] = None  # the old name of early_stop_rel_tol
 
 
 @dataclass
@@ -390,6 +394,10 @@ class LoggingConfig:
     fps: int = 20
     frames_every: int = 2
     render_px: int = 128
+    # Views of every frame (animation, TensorBoard images), side by side: mass | points | ellipses
+    # (mpmtorch.app.pictures.RENDER_KINDS).
+    render: List[str] = field(default_factory=lambda: ["mass"])
+    mp4: bool = True  # also write animation.mp4 where imageio-ffmpeg or moviepy<2 is installed
     progress: bool = True
 
 
@@ -535,6 +543,9 @@ def validate_common(cfg) -> None:
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")
     _check(16 <= lg.render_px <= 2048, "logging.render_px", "must be in [16, 2048]")
+    kinds = ("mass", "points", "ellipses")  # mpmtorch.app.pictures.RENDER_KINDS
+    _check(len(lg.render) >= 1 and all(k in kinds for k in lg.render), "logging.render",
+           f"each entry must be one of {list(kinds)} (several at once are drawn side by side), got {list(lg.render)}")
 
 
 # Loss terms that say how to arrive, not where: a loss needs another term besides them.
@@ -623,7 +634,9 @@ def validate(cfg) -> None:
         _check(op.kind == op.algorithm, "optim.kind", f"follows optim.algorithm ({op.algorithm!r}); choose the "
                f"optimizer with optim={op.kind}, got {op.kind!r}")
     _check(op.max_iterations >= 0, "optim.max_iterations", "must be >= 0")
-    _check(op.tol >= 0, "optim.tol", "must be >= 0")
+    _check(op.get("tol") is None or op.tol >= 0, "optim.tol", "must be >= 0")
+    _check(op.get("early_stop_rel_tol") is None or op.early_stop_rel_tol >= 0, "optim.early_stop_rel_tol",
+           "must be null (off) or >= 0")
     _check(op.on_nonfinite in NONFINITE, "optim.on_nonfinite", f"must be one of {list(NONFINITE)}")
     if "step_size" in op:
         _check(op.step_size > 0, "optim.step_size", f"must be positive, got {op.step_size}")

@@ -141,11 +141,14 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
         "stages": stages,
         "iterations": sum(s["iterations"] for s in stages),
         "converged": all(s["converged"] for s in stages),
+        "stop_reason": stages[-1]["stop_reason"],
+        "stop_reasons": [s["stop_reason"] for s in stages],
         "wall_time_s": time.perf_counter() - t_start,
         "loss": stages[-1]["loss"],
         "loss_terms": stages[-1]["loss_terms"],
         "initial_loss": stages[0]["initial_loss"],
-        **{k: stages[-1][k] for k in ("iou", "ejected_mass_fraction", "mass_outside_target", "chamfer")
+        **{k: stages[-1][k] for k in ("iou", "ejected_mass_fraction", "mass_outside_target", "chamfer",
+                                      "ejected_density", "edge_width_cells")
            if k in stages[-1]},
         "n_particles": particles.n,
         "dt": stages[-1]["dt"],
@@ -157,7 +160,8 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
         metrics["converged"] = False
     write_json(os.path.join(out_dir, "metrics.json"), metrics)
     save_state(os.path.join(out_dir, "final.npz"), particles, particles.initial_state())
-    pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps)
+    pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps,
+                             mp4=cfg.logging.mp4)
     tb.hparams(_hparams(cfg), {k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     tb.close()
     if failures:
@@ -280,7 +284,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         return {"done": done_now, "initial_loss": initial_loss, "initial_loss_terms": initial_terms}
 
     pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
-                                           rest_density=float(cfg.scene.density))
+                                           rest_density=float(cfg.scene.density), render_kinds=cfg.logging.render,
+                                           target_x=target_x)
     gm = loss.term("grid_mass")
     progress = None
     if cfg.logging.progress and not done:
@@ -300,7 +305,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
             if gm is not None:
                 values["shape/mass_outside_target"] = gm.mass_outside_target(final)
             if rec.iteration % cfg.logging.image_every == 0:
-                tb.image("frames/final_vs_target", step, pictures_ctx.final_vs_target(final.x, particles.mass))
+                tb.image("frames/final_vs_target", step,
+                         pictures_ctx.final_vs_target(final.x, particles.mass, final.F))
         tb.scalars(step, values)
         if loss.tracks_iterations:
             loss.on_iteration(rec.iteration, problem.final_state())  # e.g. OT re-matching every k iterations
@@ -317,13 +323,14 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         progress.close()
     # The animation of the returned controls (the best iterate: solvers never accept an increase for Algorithm 1;
     # for joint optimizers the last iterate is returned and recorded).
+    recorder = pictures.FrameRecorder(int(cfg.logging.frames_every), steps, particles.initial_state())
     with torch.no_grad():
-        r = sim.rollout(particles, steps, problem.controls, record_every=int(cfg.logging.frames_every))
+        r = sim.rollout(particles, steps, problem.controls, on_step=recorder)
         total, terms = loss(r.final)
-    frames = [pictures_ctx.mass_frame(x, particles.mass) for x in r.frames]
+    frames = [pictures_ctx.frame(x, particles.mass, F) for x, F in recorder.frames]
     tb.video("animation/best", iter_offset + solver.iteration, pictures.stack_frames(frames), cfg.logging.fps)
     tb.image("frames/final_vs_target", iter_offset + solver.iteration,
-             pictures_ctx.final_vs_target(r.final.x, particles.mass))
+             pictures_ctx.final_vs_target(r.final.x, particles.mass, r.final.F))
     save_controls(os.path.join(out_dir, "controls.pt" if stage == int(cfg.chain) else f"controls_stage{stage}.pt"),
                   problem.controls)
     if stage < int(cfg.chain):
@@ -335,6 +342,8 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
         "stage": stage,
         "iterations": solver.iteration,
         "converged": bool(solver.converged),
+        # Which rule ended the stage: converged | early_stop | max_iterations | nonfinite (solvers.STOP_REASONS).
+        "stop_reason": getattr(solver, "stop_reason", "") or ("converged" if solver.converged else "max_iterations"),
         "loss": float(total),
         "loss_terms": {k: float(v) for k, v in terms.items()},
         "initial_loss": initial_loss,
