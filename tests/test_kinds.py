@@ -184,8 +184,9 @@ def test_stvk_in_a_simulation():
 
 def test_fcontrol_keeps_the_control_schedule_api():
     assert ControlSchedule is FControl
+    # Today's ControlSchedule.every arguments, in order; `dim` (3D) was added after them as a keyword.
     assert list(inspect.signature(FControl.every).parameters) == ["stride", "steps", "n", "mode", "dtype", "device",
-                                                                  "requires_grad"]
+                                                                  "requires_grad", "dim"]
     c = FControl.every(10, 35, 4, "multiply")
     assert c.steps == [0, 10, 20, 30] and len(c) == 4 and c.mode == "multiply"
     assert all(U.requires_grad for U in c.parameters()) and c.get(5) is None

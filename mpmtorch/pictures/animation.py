@@ -15,7 +15,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ..shapes.pointcloud_io import atomic_writer
+from ..shapes.pointcloud_io import atomic_writer, creation_mode
 from .render import as_rgb_array
 
 __all__ = ["frames_to_arrays", "write_gif", "write_mp4", "video_tensor", "mp4_available"]
@@ -111,6 +111,7 @@ def write_mp4(path: PathLike, frames: Sequence, fps: float = 30, size: Optional[
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".mp4", dir=folder)
+    os.fchmod(fd, creation_mode())  # mkstemp makes 0o600: follow the umask like the run's other files
     os.close(fd)
     try:
         if tool == "imageio-ffmpeg":
