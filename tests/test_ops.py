@@ -32,6 +32,7 @@ from conftest import (
     make_particles,
     node_xi,
     random_like,
+    random_xi,
 )
 
 OPS = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep"]
@@ -438,6 +439,41 @@ def test_cpu_results_bit_identical_across_thread_counts(op, order, restore_threa
         assert torch.equal(a, b), f"{op} output {i} differs between 1 and 2 threads"
     for name in DIFF_INPUTS[op]:
         assert torch.equal(grad1[name], grad2[name]), f"{op} grad_{name} differs between 1 and 2 threads"
+
+
+def _band_particles(grid: Grid, order: int, rows: tuple[float, float], n: int, seed: int, dtype=torch.float32):
+    """``n`` random particles whose axis-0 grid coordinate lies in ``rows`` (clipped to the valid region)."""
+    gen = torch.Generator().manual_seed(seed)
+    xi = random_xi(n, grid, order, gen)
+    lo, hi = grid.valid_range(order)
+    a, b = max(rows[0], lo + 1e-3), min(rows[1], hi[0] - 1e-3)
+    xi[:, 0] = a + (b - a) * torch.rand(n, generator=gen, dtype=torch.float64)
+    return make_particles(x=grid.to_world(xi), grid=grid, order=order, dtype=dtype, seed=seed)
+
+
+@pytest.mark.parametrize("order", ORDERS, ids=["quadratic", "cubic"])
+@pytest.mark.parametrize("band", ["low_wall", "middle", "high_wall"])
+def test_substep_on_a_band_of_rows(band, order, restore_threads):
+    """The CPU substep zeroes and updates only the grid rows the stencils touch, in scratch grids kept between calls:
+    after a call that filled the whole grid, a scene in a band of rows (at a wall or inside) must still match the
+    reference and be bit-identical for 1 and 2 threads."""
+    grid = Grid(origin=(0.0, 0.0), dx=1.0 / 64, res=(64, 64))
+    rows = {"low_wall": (0.0, 4.0), "middle": (30.0, 33.5), "high_wall": (59.0, 64.0)}[band]
+    full = make_particles(n=4000, grid=grid, order=order, dtype=torch.float32, seed=21)
+    ps = _band_particles(grid, order, rows, 300, seed=22)
+    results = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        forward_backward("substep", "ops", "compiled", *op_inputs("substep", full, grid, order))  # fill the scratch
+        results[threads] = forward_backward("substep", "ops", "compiled", *op_inputs("substep", ps, grid, order))
+    out_r, grad_r = forward_backward("substep", "ops", "reference", *op_inputs("substep", ps, grid, order))
+    (out1, grad1), (out2, grad2) = results[1], results[2]
+    for i, (a, b, r) in enumerate(zip(out1, out2, out_r)):
+        assert torch.equal(a, b), f"substep output {i} differs between 1 and 2 threads"
+        assert_close(a, r, torch.float32, what=f"substep output {i}")
+    for name in DIFF_INPUTS["substep"]:
+        assert torch.equal(grad1[name], grad2[name]), f"substep grad_{name} differs between 1 and 2 threads"
+        assert_close(grad1[name], grad_r[name], torch.float32, what=f"substep grad_{name}")
 
 
 # ------------------------------------------------------------------------------------------------ materials

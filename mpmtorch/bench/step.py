@@ -15,7 +15,9 @@ Every row reports
                 It is the memory that grows with T; the transient per-step scratch (grids) is not included.
 
 ``python -m mpmtorch.bench.step --grids 128 --threads 1`` prints a table with the reference / compiled ratio;
-``--json`` prints one JSON object per row instead.
+``--json`` prints one JSON object per row instead. ``--small`` times the small scene instead: a disk of radius
+SMALL_RADIUS (2 cells of the 64-cell grid: ~50 particles there), whose time per step is the fixed per-step cost of
+the step path (per-call work, grid passes, Python and autograd), rows named "step-small".
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from .meters import SavedBytes, median_ms
 from .scenes import disk_particles
 
 WARMUP_STEPS = 3
+SMALL_RADIUS = 2.0 / 64  # the --small scene: ~50 particles on a 64-cell grid
 
 
 def _loss_weights(body: Particles) -> tuple[torch.Tensor, torch.Tensor]:
@@ -62,9 +65,10 @@ def _forward_backward(sim: Simulator, body: Particles, steps: int, weights, save
 
 def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: Optional[int] = None,
                    repeats: int = 3, dtype: torch.dtype = torch.float32,
-                   backends: Sequence[str] = ("compiled", "reference")) -> list[dict]:
+                   backends: Sequence[str] = ("compiled", "reference"), small: bool = False) -> list[dict]:
     """Time a T-step rollout of the elastic disk on each grid and backend; see the module docstring for the scene
-    and the meaning of every key. ``threads`` sets torch.set_num_threads for the run (restored after)."""
+    and the meaning of every key. ``threads`` sets torch.set_num_threads for the run (restored after); ``small``
+    times the disk of radius SMALL_RADIUS instead (rows named "step-small")."""
     if steps < 1 or repeats < 1:
         raise ValueError(f"step_benchmark: steps and repeats must be >= 1, got {steps}, {repeats}")
     if isinstance(dtype, str):
@@ -75,7 +79,10 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
     rows = []
     try:
         for n_cells in grids:
-            grid, body = disk_particles(int(n_cells), dtype=dtype)
+            if small:
+                grid, body = disk_particles(int(n_cells), radius=SMALL_RADIUS, dtype=dtype)
+            else:
+                grid, body = disk_particles(int(n_cells), dtype=dtype)
             dt = Simulator(grid).stable_dt(body)
             weights = _loss_weights(body)
             for backend in backends:
@@ -87,7 +94,7 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
                 saved = SavedBytes()
                 _forward_backward(sim, body, steps, weights, saved)
                 rows.append({
-                    "name": "step", "backend": backend, "n_particles": body.n, "grid": int(n_cells),
+                    "name": "step-small" if small else "step", "backend": backend, "n_particles": body.n, "grid": int(n_cells),
                     "dtype": str(dtype).replace("torch.", ""), "threads": torch.get_num_threads(), "steps": steps,
                     "forward_ms": fwd / steps, "forward_backward_ms": fb / steps,
                     "forward_total_ms": fwd, "forward_backward_total_ms": fb,
@@ -134,10 +141,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--backends", nargs="+", default=["compiled", "reference"], choices=["compiled", "reference"])
+    ap.add_argument("--small", action="store_true",
+                    help=f"the small scene (disk radius {SMALL_RADIUS:g}: ~50 particles on a 64-cell grid)")
     ap.add_argument("--json", action="store_true", help="one JSON object per row")
     args = ap.parse_args(argv)
     rows = step_benchmark(grids=args.grids, steps=args.steps, threads=args.threads, repeats=args.repeats,
-                          dtype=args.dtype, backends=args.backends)
+                          dtype=args.dtype, backends=args.backends, small=args.small)
     if args.json:
         for r in rows:
             print(json.dumps(r))
