@@ -81,11 +81,6 @@ def _extension(with_cuda: bool):
     include_dirs = [os.path.join(HERE, "csrc", "include")]
     opt = ["-O0", "-g"] if os.environ.get("MPMTORCH_DEBUG") == "1" else ["-O3"]
     cxx_flags = opt + ["-fvisibility=hidden"] + (["-march=native"] if os.environ.get("MPMTORCH_NATIVE", "1") == "1" else [])
-    # at::parallel_for is inline: compiled without OpenMP it runs every loop on the calling thread, whatever
-    # torch.set_num_threads says. torch's Linux wheels use OpenMP (libgomp, which the extension then shares).
-    omp = ["-fopenmp"] if sys.platform.startswith("linux") and torch.__config__.parallel_info().find("OpenMP") >= 0 \
-        else []
-    cxx_flags += omp
     if with_cuda:
         # Kernels (*.cu, nvcc, no ATen) and their torch glue (*.cpp, the host compiler): see csrc/cuda/kernels.h.
         cuda_sources = sorted(glob.glob(os.path.join("csrc", "cuda", "*.cu"))) + sorted(
@@ -109,7 +104,6 @@ def _extension(with_cuda: bool):
             include_dirs=include_dirs,
             define_macros=[("MPMTORCH_WITH_CUDA", "1")],
             extra_compile_args={"cxx": cxx_flags, "nvcc": nvcc_flags},
-            extra_link_args=omp,
             py_limited_api=False,
         )
     print("mpmtorch: building CPU kernels only (torch has no CUDA or nvcc was not found)")
@@ -118,7 +112,6 @@ def _extension(with_cuda: bool):
         cpu_sources,
         include_dirs=include_dirs,
         extra_compile_args={"cxx": cxx_flags},
-        extra_link_args=omp,
     )
 
 
