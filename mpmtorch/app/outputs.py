@@ -11,7 +11,7 @@ import torch
 
 from ..control.checkpoint import (CHECKSUM_KEY, atomic_torch_save, content_digest, read_error,
                                   validate_control_state)
-from ..control.controls import CONTROL_MODES, Controls, FControl
+from ..control.controls import CONTROL_MODES, Controls
 from ..physics.particles import Particles, State
 from ..shapes.pointcloud_io import atomic_writer, save_particles
 
@@ -79,13 +79,14 @@ def save_controls(path: str, controls, mode: Optional[str] = None) -> None:
     atomic_torch_save(data, path)
 
 
-def _cast(obj, dtype):
+def cast_floating(obj, dtype):
+    """``obj`` (tensors, dicts, lists of them) with every floating tensor cast to ``dtype``."""
     if isinstance(obj, torch.Tensor):
         return obj.to(dtype) if obj.is_floating_point() else obj
     if isinstance(obj, dict):
-        return {k: _cast(v, dtype) for k, v in obj.items()}
+        return {k: cast_floating(v, dtype) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return type(obj)(_cast(v, dtype) for v in obj)
+        return type(obj)(cast_floating(v, dtype) for v in obj)
     return obj
 
 
@@ -127,7 +128,7 @@ def load_controls(path: str, dtype: Optional[torch.dtype] = None) -> Controls:
     except ValueError as exc:
         raise ValueError(f"controls file {path}: {exc}") from None
     if dtype is not None:
-        data = _cast(data, dtype)
+        data = cast_floating(data, dtype)
     try:
         return Controls.from_state_dict(data["controls"])
     except (ValueError, KeyError, TypeError) as exc:

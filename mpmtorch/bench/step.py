@@ -40,8 +40,9 @@ SMALL_RADIUS = 2.0 / 64  # the --small scene: ~50 particles on a 64-cell grid
 
 def _loss_weights(body: Particles) -> tuple[torch.Tensor, torch.Tensor]:
     gen = torch.Generator().manual_seed(0)
-    wx = torch.randn(body.n, 2, generator=gen, dtype=torch.float64).to(body.dtype)
-    wF = torch.randn(body.n, 2, 2, generator=gen, dtype=torch.float64).to(body.dtype)
+    D = body.x.shape[1]
+    wx = torch.randn(body.n, D, generator=gen, dtype=torch.float64).to(body.dtype)
+    wF = torch.randn(body.n, D, D, generator=gen, dtype=torch.float64).to(body.dtype)
     return wx, wF
 
 

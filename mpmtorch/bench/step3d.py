@@ -26,7 +26,7 @@ from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
 from .meters import SavedBytes, median_ms
-from .step import WARMUP_STEPS
+from .step import WARMUP_STEPS, _forward, _forward_backward, _loss_weights  # the 2D benchmark's, D-generic
 
 PARTICLES_PER_CELL = 4
 
@@ -43,31 +43,6 @@ def ball_scene(n_cells: int, n_particles: int, dtype: torch.dtype = torch.float3
     x = (0.5 + r * d).to(dtype)
     vol = 4.0 / 3.0 * math.pi * radius ** 3 / n_particles
     return grid, Particles.uniform(x.contiguous(), 1.0, vol, 1e3, 0.3)
-
-
-def _loss_weights(body: Particles):
-    gen = torch.Generator().manual_seed(0)
-    wx = torch.randn(body.n, 3, generator=gen, dtype=torch.float64).to(body.dtype)
-    wF = torch.randn(body.n, 3, 3, generator=gen, dtype=torch.float64).to(body.dtype)
-    return wx, wF
-
-
-def _forward(sim: Simulator, body: Particles, steps: int) -> None:
-    with torch.no_grad():
-        sim.rollout(body, steps)
-
-
-def _forward_backward(sim: Simulator, body: Particles, steps: int, weights, saved: Optional[SavedBytes] = None):
-    x = body.x.detach().clone().requires_grad_()
-    p = Particles(x=x, mass=body.mass, vol=body.vol, E=body.E, nu=body.nu, material=body.material)
-    wx, wF = weights
-    if saved is not None:
-        with saved:
-            final = sim.rollout(p, steps).final
-    else:
-        final = sim.rollout(p, steps).final
-    ((wx * final.x).sum() + (wF * final.F).sum()).backward()
-    return x.grad
 
 
 def step3d_benchmark(sizes: Sequence[tuple[int, int]] = ((32, 10_000), (64, 100_000)), steps: int = 5,

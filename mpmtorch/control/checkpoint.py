@@ -19,7 +19,6 @@ refused.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -81,8 +80,10 @@ def content_digest(obj: Any) -> str:
     return h.hexdigest()
 
 
-def _creation_mode() -> int:
-    """0o666 less the umask: what ``open(path, "w")`` would give (mkstemp's temporary files are 0o600)."""
+def creation_mode() -> int:
+    """The permission bits a plain ``open(path, "w")`` gives a new file under this process's umask (0o666 less the
+    umask). ``tempfile.mkstemp`` creates 0o600 files; the atomic writers (checkpoints here, particle files, pictures)
+    set this mode instead, so a run's files follow the umask like every other file of its directory."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
@@ -90,7 +91,7 @@ def _creation_mode() -> int:
                     return 0o666 & ~int(line.split()[1], 8)
     except (OSError, ValueError, IndexError):
         pass
-    mask = os.umask(0o022)
+    mask = os.umask(0o022)  # elsewhere: read the umask by setting it, and put it back at once
     os.umask(mask)
     return 0o666 & ~mask
 
@@ -102,7 +103,7 @@ def atomic_torch_save(obj: Any, path: str) -> None:
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
     try:
-        os.fchmod(fd, _creation_mode())
+        os.fchmod(fd, creation_mode())
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()

@@ -11,7 +11,7 @@ The numbering of kinds and arguments is the C++ contract of csrc/op_status.h.
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Optional
 
 import torch
 

@@ -43,6 +43,7 @@ from typing import NamedTuple, Optional, Union
 import numpy as np
 import torch
 
+from ..control.checkpoint import creation_mode
 from ..physics.particles import Particles
 
 __all__ = ["atomic_writer", "creation_mode", "check_body", "FORMAT_NAME", "FORMAT_VERSION", "LoadedParticles", "save_particles", "load_particles",
@@ -83,22 +84,6 @@ class LoadedParticles(NamedTuple):
 
     particles: Particles
     Jp: Optional[torch.Tensor]
-
-
-def creation_mode() -> int:
-    """The permission bits a plain ``open(path, "w")`` gives a new file under this process's umask (0o666 less the
-    umask). ``tempfile.mkstemp`` creates 0o600 files; the atomic writers set this mode instead, so a run's files
-    follow the umask like every other file of its directory."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    mask = os.umask(0o022)  # elsewhere: read the umask by setting it, and put it back at once
-    os.umask(mask)
-    return 0o666 & ~mask
 
 
 @contextmanager

@@ -18,7 +18,7 @@ import torch
 from omegaconf import OmegaConf
 
 from ..app import build
-from ..app.outputs import _cast, load_controls
+from ..app.outputs import cast_floating, load_controls
 from ..control.controls import Control
 from ..pictures import render
 from ..shapes.pointcloud_io import load_particles
@@ -139,7 +139,7 @@ def latest_controls(directory: str, dtype: torch.dtype) -> Optional[tuple[str, C
         state = data.get("controls") if isinstance(data, dict) else None
         if not isinstance(state, dict) or "kind" not in state:
             raise ValueError(f"{path}: no controls the studio can replay (not an mpmtorch checkpoint of this version)")
-        return name, Control.from_state_dict(_cast(state, dtype))
+        return name, Control.from_state_dict(cast_floating(state, dtype))
     return None
 
 

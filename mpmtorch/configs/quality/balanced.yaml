@@ -18,4 +18,4 @@ control:
   stride: 9
 optim:
   max_iterations: 20
-  tol: 1.0e-3
+  tol: 1.0e-3  # the old name of early_stop_rel_tol: a relative-decrease early stop (stop_reason: early_stop)

@@ -19,4 +19,4 @@ control:
   stride: 9
 optim:
   max_iterations: 5
-  tol: 1.0e-3
+  tol: 1.0e-3  # the old name of early_stop_rel_tol: a relative-decrease early stop (stop_reason: early_stop)
