@@ -186,22 +186,23 @@ Tensor kirchhoff_stress_autograd(const Tensor& F, const Tensor& mu, const Tensor
 using SubstepSig = std::tuple<Tensor, Tensor, Tensor, Tensor>(const Tensor&, const Tensor&, const Tensor&,
                                                               const Tensor&, const Tensor&, const Tensor&,
                                                               const Tensor&, Floats, double, Ints, int64_t, double,
-                                                              Floats, double, double, Ints, Ints, bool);
+                                                              Floats, double, double, Ints, Ints, bool, int64_t);
 using SubstepBackwardSig = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>(
     const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
     const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, Floats, double, Ints,
-    int64_t, double, Floats, double, double, Ints, Ints, bool);
+    int64_t, double, Floats, double, double, Ints, Ints, bool, int64_t);
 
 struct Substep : torch::autograd::Function<Substep> {
   static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& v, const Tensor& C,
                                const Tensor& F, const Tensor& stress, const Tensor& mass, const Tensor& vol,
                                std::vector<double> origin, double dx, std::vector<int64_t> res, int64_t order,
                                double dt, std::vector<double> gravity, double drag, double mass_threshold,
-                               std::vector<int64_t> wall_kind, std::vector<int64_t> wall_band, bool clamp) {
+                               std::vector<int64_t> wall_kind, std::vector<int64_t> wall_band, bool clamp,
+                               int64_t tiles) {
     at::AutoDispatchBelowADInplaceOrView below;
     auto out = MPMTORCH_OP(SubstepSig, "mpmtorch::substep")
                    .call(x, v, C, F, stress, mass, vol, origin, dx, res, order, dt, gravity, drag, mass_threshold,
-                         wall_kind, wall_band, clamp);
+                         wall_kind, wall_band, clamp, tiles);
     // v_new and C_new are the next step's inputs in a rollout, so saving them costs no memory.
     ctx->save_for_backward({x, v, C, F, stress, mass, vol, std::get<1>(out), std::get<2>(out)});
     auto& d = ctx->saved_data;
@@ -216,6 +217,7 @@ struct Substep : torch::autograd::Function<Substep> {
     d["wall_kind"] = wall_kind;
     d["wall_band"] = wall_band;
     d["clamp"] = clamp;
+    d["tiles"] = tiles;
     return {std::get<0>(out), std::get<1>(out), std::get<2>(out), std::get<3>(out)};
   }
 
@@ -228,19 +230,19 @@ struct Substep : torch::autograd::Function<Substep> {
                        d["origin"].toDoubleVector(), d["dx"].toDouble(), d["res"].toIntVector(), d["order"].toInt(),
                        d["dt"].toDouble(), d["gravity"].toDoubleVector(), d["drag"].toDouble(),
                        d["mass_threshold"].toDouble(), d["wall_kind"].toIntVector(), d["wall_band"].toIntVector(),
-                       d["clamp"].toBool());
+                       d["clamp"].toBool(), d["tiles"].toInt());
     return with_nones({std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g),
                        std::get<5>(g), std::get<6>(g)},
-                      11);
+                      12);
   }
 };
 
 std::tuple<Tensor, Tensor, Tensor, Tensor> substep_autograd(
     const Tensor& x, const Tensor& v, const Tensor& C, const Tensor& F, const Tensor& stress, const Tensor& mass,
     const Tensor& vol, Floats origin, double dx, Ints res, int64_t order, double dt, Floats gravity, double drag,
-    double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp) {
+    double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp, int64_t tiles) {
   auto out = Substep::apply(x, v, C, F, stress, mass, vol, origin.vec(), dx, res.vec(), order, dt, gravity.vec(),
-                            drag, mass_threshold, wall_kind.vec(), wall_band.vec(), clamp);
+                            drag, mass_threshold, wall_kind.vec(), wall_band.vec(), clamp, tiles);
   return {out[0], out[1], out[2], out[3]};
 }
 

@@ -59,8 +59,10 @@ inline void check_grid_update_args(const char* op, int64_t D, double dt, c10::Ar
 template <typename T, int D>
 GridUpdateParams<T, D> make_grid_update_params(double dt, c10::ArrayRef<double> gravity, double drag,
                                                double mass_threshold, c10::ArrayRef<int64_t> wall_kind,
-                                               c10::ArrayRef<int64_t> wall_band, c10::ArrayRef<int64_t> res) {
+                                               c10::ArrayRef<int64_t> wall_band, c10::ArrayRef<int64_t> res,
+                                               int64_t tiles = 1) {
   GridUpdateParams<T, D> p;
+  p.tile_rows = res[0] / tiles;
   p.dt = static_cast<T>(dt);
   p.damping = static_cast<T>(1.0 - dt * drag);
   p.mass_threshold = static_cast<T>(mass_threshold);

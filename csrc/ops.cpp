@@ -62,12 +62,14 @@ TORCH_LIBRARY(mpmtorch, m) {
   m.def(
       "substep(Tensor x, Tensor v, Tensor C, Tensor F, Tensor stress, Tensor mass, Tensor vol, float[] origin, "
       "float dx, int[] res, int order, float dt, float[] gravity, float drag, float mass_threshold, "
-      "int[] wall_kind, int[] wall_band, bool clamp) -> (Tensor, Tensor, Tensor, Tensor)");
+      "int[] wall_kind, int[] wall_band, bool clamp, int tiles=1) -> (Tensor, Tensor, Tensor, Tensor)");
+  // tiles: B independent scenes whose grids lie back to back along axis 0 (res[0] = B x nodes per scene); each
+  // scene's walls and position clamp act at its own faces, and no stencil may cross a tile face. 1: one scene.
   // substep_backward takes the forward's outputs v_new and C_new (kept anyway as the next step's inputs) instead of
   // recomputing G2P.
   m.def(
       "substep_backward(Tensor grad_x_new, Tensor grad_v_new, Tensor grad_C_new, Tensor grad_F_new, Tensor v_new, "
       "Tensor C_new, Tensor x, Tensor v, Tensor C, Tensor F, Tensor stress, Tensor mass, Tensor vol, float[] origin, float dx, int[] res, "
       "int order, float dt, float[] gravity, float drag, float mass_threshold, int[] wall_kind, int[] wall_band, "
-      "bool clamp) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "bool clamp, int tiles=1) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }

@@ -7,13 +7,16 @@ builds it, unless ``MPMTORCH_BACKEND=reference`` is set, which selects the pure-
 from .ops import extension as _extension
 
 if _extension.load():
+    from .ops import batching as _batching
     from .ops import functions as _ops
 
     _ops.register()
+    _batching.register()
 
 from .control import (  # noqa: E402
     CONTROL_MODES,
     Control,
+    ControlModule,
     ControlSchedule,
     Controls,
     FControl,
@@ -33,12 +36,13 @@ from .physics.materials import (  # noqa: E402
 from .ops.functions import BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, substep  # noqa: E402
 from .physics.particles import Particles, State  # noqa: E402
 from .physics.simulator import Body, Rollout, Simulator  # noqa: E402
+from .physics.batched import BatchedRollout, BatchedScenes  # noqa: E402
 from .physics.stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning, cfl_dt  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BACKENDS", "CONTROL_MODES", "Body", "Control", "ControlSchedule", "Controls", "FControl", "FixedCorotated",
+    "BACKENDS", "BatchedRollout", "BatchedScenes", "CONTROL_MODES", "Body", "Control", "ControlModule", "ControlSchedule", "Controls", "FControl", "FixedCorotated",
     "Fluid", "Grid", "Material", "MaterialControl", "NeoHookean", "NonFiniteError", "OutOfDomainError", "Particles",
     "Rollout", "SimulationError", "Simulator", "Snow", "StabilityWarning", "State", "TorchStress", "Wall", "Walls",
     "apply_control", "cfl_dt", "g2p", "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "substep",

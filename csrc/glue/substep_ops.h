@@ -30,16 +30,50 @@ struct SubstepArgs {
   c10::ArrayRef<int64_t> wall_kind;
   c10::ArrayRef<int64_t> wall_band;
   bool clamp;
+  int64_t tiles;  // independent scenes laid back to back along axis 0 (res[0] / tiles nodes each); 1: one scene
 
   void check(const char* op, int64_t D) const {
     check_grid_args(op, origin, dx, res, order, D);
     check_grid_update_args(op, D, dt, gravity, drag, mass_threshold, wall_kind, wall_band);
+    TORCH_CHECK_VALUE(tiles >= 1 && res[0] % tiles == 0 && res[0] / tiles >= order + 1, op,
+                      ": tiles must be >= 1 and divide res[0] into scenes of at least ", order + 1,
+                      " nodes (the stencil width), got tiles ", tiles, " with res ", res);
   }
   template <typename T, int D>
   GridUpdateParams<T, D> grid_update() const {
-    return make_grid_update_params<T, D>(dt, gravity, drag, mass_threshold, wall_kind, wall_band, res);
+    return make_grid_update_params<T, D>(dt, gravity, drag, mass_threshold, wall_kind, wall_band, res, tiles);
+  }
+  template <typename T, int D>
+  GridSpec<T, D> grid(const char* op) const {
+    GridSpec<T, D> g = make_grid_spec<T, D>(op, origin, dx, res);
+    if (tiles > 1) g.tile_rows = res[0] / tiles;
+    return g;
   }
 };
+
+// With tiled scenes, every particle's stencil must lie inside one tile along axis 0: a stencil across a tile face
+// would couple two scenes. The kernels check the whole grid; this checks the tiles (computed as the kernels' Stencil
+// computes its base node, in x's dtype), raising the out-of-grid status of the first such particle.
+template <int Order>
+void check_inside_tiles(const char* op, const at::Tensor& x, c10::ArrayRef<double> origin, double dx,
+                        int64_t tile_rows) {
+  const at::Tensor xi = (x.select(1, 0) - origin[0]) * (1.0 / dx);
+  const at::Tensor base = Order == 2 ? at::floor(xi - 0.5) : at::floor(xi) - 1.0;
+  const at::Tensor in_tile = at::remainder(base, static_cast<double>(tile_rows));
+  // Non-finite positions are left to the kernels (they name them non_finite_input).
+  const at::Tensor bad = at::isfinite(xi) & (in_tile > static_cast<double>(tile_rows - BSpline<Order>::kWidth));
+  const at::Tensor first = at::argmax(bad.to(at::kByte));
+  if (bad.any().item<bool>()) raise_status(op, Status::at(StatusKind::kOutOfGrid, StatusArg::kX, first.item<int64_t>()), x);
+}
+
+inline void check_tiles(const char* op, const SubstepArgs& a, const at::Tensor& x) {
+  if (a.tiles == 1 || x.size(0) == 0) return;
+  if (a.order == 2) {
+    check_inside_tiles<2>(op, x, a.origin, a.dx, a.res[0] / a.tiles);
+  } else {
+    check_inside_tiles<3>(op, x, a.origin, a.dx, a.res[0] / a.tiles);
+  }
+}
 
 inline void check_substep_inputs(const char* op, const at::Tensor& x, const at::Tensor& v, const at::Tensor& C,
                                  const at::Tensor& F, const at::Tensor& tau, const at::Tensor& m,
@@ -54,20 +88,22 @@ struct SubstepOps {
       const at::Tensor& x, const at::Tensor& v, const at::Tensor& C, const at::Tensor& F, const at::Tensor& stress,
       const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
       c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
-      double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band, bool clamp) {
+      double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band, bool clamp,
+      int64_t tiles) {
     const char* op = "mpmtorch.substep";
     thread_status() = Status{};
-    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
     const int64_t D = check_positions(op, x);
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
+    check_tiles(op, a, x);
     const auto guard = B::guard(x);
     auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C), F_new = at::empty_like(F);
     if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
-      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      const auto g = a.template grid<T, kD>(op);
       const SubstepOutputs<T, kD> out{x_new.data_ptr<T>(), v_new.data_ptr<T>(), C_new.data_ptr<T>(),
                                       F_new.data_ptr<T>()};
       Status st = allocate(op, [&] {
@@ -94,10 +130,10 @@ struct SubstepOps {
                    const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
                    c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
                    double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band,
-                   bool clamp) {
+                   bool clamp, int64_t tiles) {
     const char* op = "mpmtorch.substep_backward";
     thread_status() = Status{};
-    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
     const int64_t D = check_positions(op, x);
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
@@ -117,7 +153,7 @@ struct SubstepOps {
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
-      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      const auto g = a.template grid<T, kD>(op);
       const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
       const P2GGrads<T, kD> out{gx.data_ptr<T>(),   gv.data_ptr<T>(), gC.data_ptr<T>(),
                                 gtau.data_ptr<T>(), gm.data_ptr<T>(), gvol.data_ptr<T>()};

@@ -3,5 +3,6 @@
 from .controls import CONTROL_MODES, Control, ControlSchedule, Controls, FControl, apply_control
 from .material_control import MaterialControl
 from .mass_control import MassControl
+from .module import ControlModule
 
-__all__ = ["CONTROL_MODES", "Control", "ControlSchedule", "Controls", "FControl", "MassControl", "MaterialControl", "apply_control"]
+__all__ = ["CONTROL_MODES", "Control", "ControlSchedule", "ControlModule", "Controls", "FControl", "MassControl", "MaterialControl", "apply_control"]

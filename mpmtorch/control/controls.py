@@ -63,6 +63,9 @@ class Control:
                                 'kind'; ``from_state_dict(sd)`` (classmethod) rebuilds the control from it
       load_state_dict(sd)       copy the values of a state_dict into this control's tensors in place (the same
                                 steps and shapes, else ValueError)
+      concatenate(cs, sizes)    classmethod (optional): one control over the concatenated particles of several
+                                scenes (sizes: their particle counts) that acts on each scene as its own control
+                                would; how mpmtorch.BatchedScenes takes one control per scene
     """
 
     kind: str = ""
@@ -114,6 +117,13 @@ class Control:
     def describe(self) -> str:
         """A short label for logs and metrics."""
         return self.name
+
+    def as_module(self):
+        """This control's tensors as the parameters (learnable ones) and buffers of a torch module that acts as
+        this control (mpmtorch.control.module.ControlModule): ``.parameters()``, ``.to()``, ``state_dict()``."""
+        from .module import ControlModule
+
+        return ControlModule(self)
 
     def __len__(self) -> int:
         return len(self.steps)
@@ -211,6 +221,27 @@ class FControl(Control):
         _copy_values("FControl.load_state_dict", self.controls, sd["controls"])
 
     @classmethod
+    def concatenate(cls, controls: Sequence["FControl"], sizes: Sequence[int]) -> "FControl":
+        """One F control over the concatenated particles of several scenes (mpmtorch.BatchedScenes): the same mode
+        and control steps in each; U at step t is the scenes' U_t stacked in scene order, so gradients reach each
+        scene's own tensors. A [1, D, D] U (broadcast over a scene) is expanded to its scene's size."""
+        _same("FControl.concatenate", "mode", [c.mode for c in controls])
+        _same("FControl.concatenate", "control steps", [c.steps for c in controls])
+        merged = {}
+        for t in controls[0].steps:
+            parts = []
+            for b, (c, n) in enumerate(zip(controls, sizes)):
+                U = c.controls[t]
+                if U.shape[0] != n:
+                    if U.shape[0] != 1:
+                        raise ValueError(f"FControl.concatenate: scene {b}'s control at step {t} has {U.shape[0]} "
+                                         f"rows for {n} particles (give [N, D, D] or [1, D, D])")
+                    U = U.expand(n, *U.shape[1:])
+                parts.append(U)
+            merged[t] = torch.cat(parts)
+        return cls(merged, controls[0].mode, name=controls[0].name)
+
+    @classmethod
     def from_state_dict(cls, sd: Mapping) -> "FControl":
         return cls({int(k): U for k, U in sd["controls"].items()}, sd.get("mode", "add"), sd.get("name", "F"))
 
@@ -297,6 +328,22 @@ class Controls(Control):
             c.load_state_dict(saved[c.name])
 
     @classmethod
+    def concatenate(cls, controls: Sequence["Controls"], sizes: Sequence[int]) -> "Controls":
+        """Several scenes' collections (the same names, kinds and order in each) as one: each named control
+        concatenated by its kind."""
+        _same("Controls.concatenate", "control names", [[c.name for c in cs.items] for cs in controls])
+        merged = []
+        for k, first in enumerate(controls[0].items):
+            kind = type(first)
+            parts = [cs.items[k] for cs in controls]
+            if any(type(c) is not kind for c in parts):
+                raise TypeError(f"Controls.concatenate: control {first.name!r} is of different kinds across scenes")
+            if not hasattr(kind, "concatenate"):
+                raise TypeError(f"Controls.concatenate: {kind.__name__} has no concatenate(controls, sizes)")
+            merged.append(kind.concatenate(parts, sizes))
+        return cls(merged)
+
+    @classmethod
     def from_state_dict(cls, sd: Mapping) -> "Controls":
         if sd.get("kind") != cls.kind:
             return Controls([Control.from_state_dict(sd)])
@@ -304,6 +351,14 @@ class Controls(Control):
 
     def describe(self) -> str:
         return ", ".join(c.describe() for c in self.items)
+
+
+def _same(what: str, name: str, values: Sequence) -> None:
+    """Scenes' controls concatenate only where they agree on ``name``: the first disagreement, named."""
+    for b, v in enumerate(values):
+        if v != values[0]:
+            raise ValueError(f"{what}: scene {b}'s {name} {v!r} differ from scene 0's {values[0]!r}; controls of a "
+                             f"batch concatenate only where every scene's agree")
 
 
 def latest_step(steps: Sequence[int], step: int) -> Optional[int]:

@@ -16,11 +16,11 @@ target whose masses are weights, compare mass distributions (``losses.DensityLos
 
 from __future__ import annotations
 
-from typing import Mapping, Optional
+from typing import Mapping, Optional, Sequence
 
 import torch
 
-from .controls import Control, _copy_values, latest_step
+from .controls import Control, _copy_values, _same, latest_step
 
 
 class MassControl(Control):
@@ -29,7 +29,8 @@ class MassControl(Control):
     kind = "mass"
 
     def __init__(self, mass0: torch.Tensor, controls: Mapping[int, torch.Tensor], conserve: bool = True,
-                 max_log_ratio: Optional[float] = None, name: str = "mass"):
+                 max_log_ratio: Optional[float] = None, name: str = "mass",
+                 segments: Optional[Sequence[int]] = None):
         if not isinstance(mass0, torch.Tensor) or mass0.dim() != 1:
             raise ValueError("MassControl: mass0 must be an [N] tensor")
         if not bool(torch.isfinite(mass0).all()) or not bool((mass0 > 0).all()):
@@ -45,6 +46,11 @@ class MassControl(Control):
                 raise ValueError(f"MassControl: the control at step {step} must be a [{mass0.shape[0]}] tensor")
         if not self.controls:
             raise ValueError("MassControl: needs at least one control step")
+        # segments: the particle counts of scenes concatenated by :meth:`concatenate`; conserve keeps each scene's
+        # total (a softmax per segment). None: one scene.
+        self.segments = None if segments is None else [int(n) for n in segments]
+        if self.segments is not None and sum(self.segments) != mass0.shape[0]:
+            raise ValueError(f"MassControl: segments {self.segments} must add up to the {mass0.shape[0]} particles")
         self._steps = sorted(self.controls)
         self._key = ("mass", id(self))
 
@@ -81,6 +87,9 @@ class MassControl(Control):
         if self.conserve:
             # A softmax of log m0 + r, scaled to the base total (shifted by its max: no overflow for large r).
             z = torch.log(m0) + r
+            if self.segments is not None:
+                return torch.cat([m.sum() * torch.softmax(zs, 0)
+                                  for m, zs in zip(m0.split(self.segments), z.split(self.segments))])
             return m0.sum() * torch.softmax(z, 0)
         return m0 * torch.exp(r)
 
@@ -115,6 +124,25 @@ class MassControl(Control):
             raise ValueError(f"{what}: saved parametrization (conserve {sd.get('conserve')}, max_log_ratio "
                              f"{sd.get('max_log_ratio')}) differs from this control's")
         _copy_values(what, self.controls, sd["controls"])
+
+    @classmethod
+    def concatenate(cls, controls: Sequence["MassControl"], sizes: Sequence[int]) -> "MassControl":
+        """One mass control over several scenes' concatenated particles (mpmtorch.BatchedScenes): the same steps
+        and parametrization in each; with ``conserve`` each scene keeps its own total (segments)."""
+        what = "MassControl.concatenate"
+        _same(what, "control steps", [c.steps for c in controls])
+        _same(what, "conserve", [c.conserve for c in controls])
+        _same(what, "max_log_ratio", [c.max_log_ratio for c in controls])
+        segments = []
+        for b, (c, n) in enumerate(zip(controls, sizes)):
+            if c.mass0.shape[0] != n:
+                raise ValueError(f"{what}: scene {b}'s control is about {c.mass0.shape[0]} particles, the scene has "
+                                 f"{n}")
+            segments += c.segments if c.segments is not None else [n]
+        return cls(torch.cat([c.mass0 for c in controls]),
+                   {t: torch.cat([c.controls[t] for c in controls]) for t in controls[0].steps},
+                   conserve=controls[0].conserve, max_log_ratio=controls[0].max_log_ratio, name=controls[0].name,
+                   segments=segments)
 
     @classmethod
     def from_state_dict(cls, sd: Mapping) -> "MassControl":

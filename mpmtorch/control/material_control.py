@@ -18,7 +18,7 @@ from typing import Mapping, Optional, Sequence
 
 import torch
 
-from .controls import Control, _copy_values, latest_step
+from .controls import Control, _copy_values, _same, latest_step
 
 
 class MaterialControl(Control):
@@ -120,6 +120,22 @@ class MaterialControl(Control):
             raise ValueError(f"{what}: saved parametrization (nu_range {sd.get('nu_range')}, max_log_ratio "
                              f"{sd.get('max_log_ratio')}) differs from this control's")
         _copy_values(what, self.controls, sd["controls"])
+
+    @classmethod
+    def concatenate(cls, controls: Sequence["MaterialControl"], sizes: Sequence[int]) -> "MaterialControl":
+        """One material control over several scenes' concatenated particles (mpmtorch.BatchedScenes): the same
+        steps and parametrization in each; E0, nu0 and every step's s stacked in scene order (the map from s to
+        E, nu is per particle, so each scene gets what its own control gives)."""
+        what = "MaterialControl.concatenate"
+        _same(what, "control steps", [c.steps for c in controls])
+        _same(what, "nu_range", [c.nu_range for c in controls])
+        _same(what, "max_log_ratio", [c.max_log_ratio for c in controls])
+        for b, (c, n) in enumerate(zip(controls, sizes)):
+            if c.E0.shape[0] != n:
+                raise ValueError(f"{what}: scene {b}'s control is about {c.E0.shape[0]} particles, the scene has {n}")
+        return cls(torch.cat([c.E0 for c in controls]), torch.cat([c.nu0 for c in controls]),
+                   {t: torch.cat([c.controls[t] for c in controls]) for t in controls[0].steps},
+                   nu_range=controls[0].nu_range, max_log_ratio=controls[0].max_log_ratio, name=controls[0].name)
 
     @classmethod
     def from_state_dict(cls, sd: Mapping) -> "MaterialControl":

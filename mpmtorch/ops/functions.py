@@ -32,7 +32,7 @@ import torch
 from . import errors
 from . import extension as _extension
 from . import reference
-from .params import GridSpec, GridUpdate, SubstepParams, check_dt
+from .params import GridSpec, GridUpdate, SubstepParams, check_dt, check_tiles
 
 __all__ = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "substep_with", "BACKENDS"]
 
@@ -83,14 +83,65 @@ _OPS: dict = {}  # name -> torch.ops.mpmtorch.<name>.default
 
 
 def _compiled(name: str, tensors: dict, args: tuple):
-    """torch.ops.mpmtorch.<name>(*tensors, *args), a kernel status raised as its typed OpError."""
+    """torch.ops.mpmtorch.<name>(*tensors, *args), a kernel status raised as its typed OpError. Under a torch.func
+    transform (grad, vjp, vmap) the call goes through :class:`_FuncTorchOp` instead (see there)."""
     op = _OPS.get(name)
     if op is None:
         op = _OPS[name] = getattr(torch.ops.mpmtorch, name).default
     try:
+        if torch._C._functorch.maybe_current_level() is not None:
+            return _FuncTorchOp.apply(name, len(tensors), *tensors.values(), *args)
         return op(*tensors.values(), *args)
     except ValueError as exc:
         errors.raise_typed(f"mpmtorch.{name}", exc, tensors)
+
+
+def _cotangent(g, like):
+    return torch.zeros_like(like) if g is None else g.contiguous()
+
+
+# name -> (backward op, its tensor arguments from (cotangents, inputs, outputs), how many inputs get a gradient)
+_BACKWARDS = {
+    "p2g": ("p2g_backward", lambda g, i, o: (_cotangent(g[0], o[0]), _cotangent(g[1], o[1]), *i), 6),
+    "g2p": ("g2p_backward", lambda g, i, o: (_cotangent(g[0], o[0]), _cotangent(g[1], o[1]), *i), 2),
+    "p2g_mass": ("p2g_mass_backward", lambda g, i, o: (_cotangent(g[0], o[0]), *i), 2),
+    "kirchhoff_stress": ("kirchhoff_stress_backward", lambda g, i, o: (_cotangent(g[0], o[0]), *i), 3),
+    "substep": ("substep_backward", lambda g, i, o: (*(_cotangent(c, t) for c, t in zip(g, o)), o[1], o[2], *i), 7),
+}
+
+
+class _FuncTorchOp(torch.autograd.Function):
+    """The compiled ops under torch.func transforms. Their autograd is one C++ registration (csrc/autograd.cpp),
+    which torch.func.grad refuses ("cannot use C++ torch::autograd::Function with functorch transforms"); this
+    Python Function (setup_context style, which functorch supports) has the same derivative: the registered backward
+    op, with the C++ autograd's arguments. Its vmap rule is generated: vmap runs the forward and backward ops through
+    their batching rules (mpmtorch/ops/batching.py). Used only while a transform is active."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(name, n_tensors, *args):
+        return _OPS[name](*args)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        name, n_tensors, *args = inputs
+        ctx.name, ctx.n_tensors, ctx.tail = name, n_tensors, tuple(args[n_tensors:])
+        outs = output if isinstance(output, tuple) else (output,)
+        ctx.save_for_backward(*args[:n_tensors], *outs)
+        ctx.n_outputs = len(outs)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        saved = ctx.saved_tensors
+        inputs, outputs = saved[:ctx.n_tensors], saved[ctx.n_tensors:]
+        backward_name, build, n_grads = _BACKWARDS[ctx.name]
+        op = _OPS.get(backward_name)
+        if op is None:
+            op = _OPS[backward_name] = getattr(torch.ops.mpmtorch, backward_name).default
+        g = op(*build(grads, inputs, outputs), *ctx.tail)
+        g = g if isinstance(g, tuple) else (g,)
+        return (None, None, *g[:n_grads], *([None] * (ctx.n_tensors - n_grads)), *([None] * len(ctx.tail)))
 
 
 # --------------------------------------------------------------------------------------------------- fake kernels
@@ -256,19 +307,22 @@ def kirchhoff_stress(F, mu, lam, material, *, backend: str = "compiled"):
 
 
 def substep(x, v, C, F, stress, mass, vol, origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind,
-            wall_band, clamp, *, backend: str = "compiled"):
+            wall_band, clamp, tiles: int = 1, *, backend: str = "compiled"):
     """One fused MLS-MPM substep: P2G -> grid update -> G2P -> x' = x + dt v', F' = (I + dt C') F.
 
     Returns (x', v', C', F'). The backward recomputes the grid from the saved particle state. The scalar arguments
     are those of :class:`mpmtorch.ops.params.SubstepParams`; :func:`substep_with` takes that object instead.
-    Prefer :class:`mpmtorch.Simulator`, which validates a scene once and calls this per step.
+    ``tiles`` = B: the grid holds B independent scenes back to back along axis 0 (res[0] / B nodes each): each
+    scene's walls and clamp act at its own faces, and a particle whose stencil crosses a tile face is an
+    OutOfGridError. Prefer :class:`mpmtorch.Simulator` (and :class:`mpmtorch.BatchedScenes` for batches), which
+    validate a scene once and call this per step.
     """
     op = "mpmtorch.substep"
     _check_backend(op, backend)
     n, D = _check_positions(op, x)
-    params = SubstepParams(GridSpec.checked(op, origin, dx, res, order, D),
-                           GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D),
-                           bool(clamp))
+    grid = GridSpec.checked(op, origin, dx, res, order, D)
+    params = SubstepParams(grid, GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D),
+                           bool(clamp), check_tiles(op, tiles, grid.res, grid.order))
     for name, t, shape in (("v", v, (n, D)), ("C", C, (n, D, D)), ("F", F, (n, D, D)),
                            ("stress", stress, (n, D, D)), ("mass", mass, (n,)), ("vol", vol, (n,))):
         _check_tensor(op, name, t, shape, x)

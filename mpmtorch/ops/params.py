@@ -7,6 +7,7 @@ public functions, the simulator, the fake kernels and the reference twins all ta
     grid:         float[] origin, float dx, int[] res, int order
     grid update:  float dt, float[] gravity, float drag, float mass_threshold, int[] wall_kind, int[] wall_band
     clamp:        bool clamp
+    scenes:       int tiles   (B independent scenes laid back to back along axis 0; 1: one scene)
 
 Why typed schema arguments and not a packed params tensor: the fake kernels need ``res`` as Python ints to give
 the grid outputs their shapes (a tensor's values are data-dependent under torch.compile), opcheck and
@@ -22,7 +23,7 @@ from typing import Sequence
 
 from .stencil import SPLINE_ORDERS
 
-__all__ = ["MAX_GRID_NODES", "GridSpec", "GridUpdate", "SubstepParams", "check_dt"]
+__all__ = ["MAX_GRID_NODES", "GridSpec", "GridUpdate", "SubstepParams", "check_dt", "check_tiles"]
 
 # The largest grid the ops accept (csrc/kernel_args.h, kMaxGridNodes): 1024^3 or 32768^2 nodes.
 MAX_GRID_NODES = 2 ** 30
@@ -116,24 +117,38 @@ class GridUpdate:
         return self.dt, list(self.gravity), self.drag, self.mass_threshold, list(self.wall_kind), list(self.wall_band)
 
 
+def check_tiles(op: str, tiles, res: Sequence[int], order: int) -> int:
+    """The number of scenes tiled along axis 0, checked against the grid: it must divide res[0] into tiles at least
+    one stencil wide."""
+    if isinstance(tiles, bool) or not isinstance(tiles, int) or tiles < 1:
+        raise ValueError(f"{op}: tiles must be an int >= 1 (the number of scenes along axis 0), got {tiles!r}")
+    if res[0] % tiles or res[0] // tiles < order + 1:
+        raise ValueError(f"{op}: tiles {tiles} must divide res[0] = {res[0]} into scenes of at least {order + 1} "
+                         f"nodes (the stencil width)")
+    return tiles
+
+
 @dataclass(frozen=True)
 class SubstepParams:
-    """Everything but the particle tensors of one substep: the grid, the grid update and whether positions are
-    clamped into the grid (True) or an out-of-grid particle is an error (False). Build with :meth:`build` (checks
-    every field); ``args()`` is the flat schema tail of ``torch.ops.mpmtorch.substep``, computed once."""
+    """Everything but the particle tensors of one substep: the grid, the grid update, whether positions are
+    clamped into the grid (True) or an out-of-grid particle is an error (False), and ``tiles``: how many independent
+    scenes the grid holds back to back along axis 0 (each scene's walls and clamp act at its own faces; see
+    mpmtorch.BatchedScenes). Build with :meth:`build` (checks every field); ``args()`` is the flat schema tail of
+    ``torch.ops.mpmtorch.substep``, computed once."""
 
     grid: GridSpec
     update: GridUpdate
     clamp: bool
+    tiles: int = 1
 
     @classmethod
     def build(cls, origin: Sequence[float], dx: float, res: Sequence[int], order: int, dt: float,
               gravity: Sequence[float], drag: float, mass_threshold: float, wall_kind: Sequence[int],
-              wall_band: Sequence[int], clamp: bool, op: str = "mpmtorch.substep") -> "SubstepParams":
+              wall_band: Sequence[int], clamp: bool, tiles: int = 1, op: str = "mpmtorch.substep") -> "SubstepParams":
         D = len(res) if isinstance(res, (list, tuple)) else 2
         grid = GridSpec.checked(op, origin, dx, res, order, D)
         update = GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D)
-        return cls(grid, update, bool(clamp))
+        return cls(grid, update, bool(clamp), check_tiles(op, tiles, grid.res, grid.order))
 
     @property
     def dim(self) -> int:
@@ -142,6 +157,6 @@ class SubstepParams:
     def args(self) -> tuple:
         cached = self.__dict__.get("_args")
         if cached is None:
-            cached = (*self.grid.args(), *self.update.args(), self.clamp)
+            cached = (*self.grid.args(), *self.update.args(), self.clamp, self.tiles)
             object.__setattr__(self, "_args", cached)
         return cached

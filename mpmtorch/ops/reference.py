@@ -7,6 +7,12 @@ Symbols (Hu et al. 2018): ``x`` positions [N, D], ``v`` velocities [N, D], ``C``
 ``stress`` Kirchhoff stress tau = P F^T [N, D, D], ``mass`` [N], ``vol`` [N], grid ``origin`` [D] and ``dx`` in
 world units, ``res`` nodes per axis, ``order`` 2 (quadratic) or 3 (cubic) B-spline, ``dt`` seconds.
 A node i sits at origin + i dx; grids are [*res] (mass) and [*res, D] (momentum, velocity).
+
+Checks under torch.compile: in eager mode a failed check (a particle outside the grid, an undefined stress) reads
+its mask on the host and raises the typed OpError naming the first failing particle, as the kernels do. Inside a
+region torch.compile traces (``torch.compiler.is_compiling()``), the same condition is a ``torch._assert_async``
+op instead: no host read and no graph break, so a reference step compiles with ``fullgraph=True``; a failure then
+raises a RuntimeError naming the op and the check (not the particle; rerun eagerly for that).
 """
 
 from __future__ import annotations
@@ -53,12 +59,29 @@ def _inertia_inv(order: int, dx: float) -> float:
     return (4.0 if order == 2 else 3.0) / (dx * dx)
 
 
-def _check_inside(op: str, x: torch.Tensor, origin: Sequence[float], dx: float, res: Sequence[int], order: int):
+def _failed(op: str, bad: torch.Tensor, what: str) -> bool:
+    """Whether check ``bad`` (a [N] mask) failed, read on the host in eager mode. While torch.compile traces, the
+    check is an assert op instead (no host read, no graph break) and this returns False."""
+    if torch.compiler.is_compiling():
+        torch._assert_async(~bad.any(), f"{op}: {what} (a check of the reference twin; run eagerly to name the "
+                                        f"particle)")
+        return False
+    return bool(bad.any())
+
+
+def _check_inside(op: str, x: torch.Tensor, origin: Sequence[float], dx: float, res: Sequence[int], order: int,
+                  tiles: int = 1):
     lo_m, hi_m = margins(order)
     xi = (x - torch.as_tensor(origin, dtype=x.dtype, device=x.device)) / dx
     hi = torch.as_tensor([r - hi_m for r in res], dtype=x.dtype, device=x.device)
     bad = ~((xi >= lo_m) & (xi < hi)).all(dim=1)
-    if bool(bad.any()):
+    if tiles > 1:
+        # Tiled scenes: the stencil along axis 0 must also lie inside one tile (the kernels' base-node rule).
+        rows = res[0] // tiles
+        base = torch.floor(xi[:, 0].detach() - 0.5) if order == 2 else torch.floor(xi[:, 0].detach()) - 1.0
+        bad = bad | (torch.remainder(base, rows) > rows - width(order))
+    if _failed(op, bad, "a particle's B-spline stencil is outside the grid (or its tile) or its position is not "
+                        "finite"):
         p = errors.first_index(bad)
         kind = "out_of_grid" if bool(torch.isfinite(x[p]).all()) else "non_finite_input"
         raise errors.from_status(op, kind, "x", p, x)
@@ -151,7 +174,8 @@ def _kirchhoff_stress_3d(F, mu, lam, material):
         return _connected(torch.zeros_like(F), F, mu, lam)
     invalid = (material < 0) | (material > 2)
     undefined = (material == 1) & ~(rotation._det(F) > 0)
-    if bool((invalid | undefined).any()):
+    if _failed("mpmtorch.reference.kirchhoff_stress", invalid | undefined,
+               "an invalid material id, or a neo-Hookean particle with J = det F <= 0"):
         p = errors.first_index(invalid | undefined)
         if bool(invalid[p]):
             raise errors.from_status("mpmtorch.reference.kirchhoff_stress", "invalid_material", "material", p,
@@ -191,7 +215,8 @@ def kirchhoff_stress(F, mu, lam, material):
     # neo-Hookean
     invalid = (material < 0) | (material > 2)
     undefined = (material == 1) & ~(J > 0)
-    if bool((invalid | undefined).any()):
+    if _failed("mpmtorch.reference.kirchhoff_stress", invalid | undefined,
+               "an invalid material id, or a neo-Hookean particle with J = det F <= 0"):
         # The first failing particle, as the kernels report it (an invalid id and an undefined stress alike).
         p = errors.first_index(invalid | undefined)
         if bool(invalid[p]):
@@ -206,8 +231,9 @@ def kirchhoff_stress(F, mu, lam, material):
     return torch.where(m == 0, tau_fc, torch.where(m == 1, tau_nh, tau_fl))
 
 
-def grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kind, wall_band):
-    """Grid momentum -> velocity [*res, D]: division by mass above the threshold, gravity, drag, walls."""
+def grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kind, wall_band, tiles: int = 1):
+    """Grid momentum -> velocity [*res, D]: division by mass above the threshold, gravity, drag, walls (with
+    ``tiles`` scenes along axis 0, each scene's walls at its own faces)."""
     D = grid_mom.shape[-1]
     res = grid_mass.shape
     active = grid_mass > mass_threshold
@@ -218,12 +244,16 @@ def grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kin
     keep = torch.ones_like(u, dtype=torch.bool)
     for a in range(D):
         idx = torch.arange(res[a], device=u.device).reshape([-1 if k == a else 1 for k in range(D)])
+        r = res[a]
+        if a == 0 and tiles > 1:
+            r = res[0] // tiles
+            idx = idx % r  # the row inside the node's own scene
         for side in range(2):
             kind = int(wall_kind[2 * a + side])
             band = int(wall_band[2 * a + side])
             if kind == 0:
                 continue
-            in_band = (idx < band) if side == 0 else (idx >= res[a] - band)
+            in_band = (idx < band) if side == 0 else (idx >= r - band)
             in_band = in_band.expand(res)
             if kind == 2:
                 keep = keep & ~in_band[..., None]
@@ -236,22 +266,30 @@ def grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kin
 
 
 def substep(x, v, C, F, stress, mass, vol, origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind,
-            wall_band, clamp):
-    """One MLS-MPM substep: P2G -> grid update -> G2P -> x' = x + dt v', F' = (I + dt C') F."""
+            wall_band, clamp, tiles=1):
+    """One MLS-MPM substep: P2G -> grid update -> G2P -> x' = x + dt v', F' = (I + dt C') F. ``tiles`` > 1: that
+    many independent scenes back to back along axis 0, walls and clamp at each scene's own faces."""
     if x.shape[0] == 0:
         return tuple(_connected(t.clone(), x, v, C, F, stress, mass, vol) for t in (x, v, C, F))
-    _check_inside("mpmtorch.reference.substep", x, origin, dx, res, order)
+    _check_inside("mpmtorch.reference.substep", x, origin, dx, res, order, tiles)
     grid_mass, grid_mom = p2g(x, v, C, stress, mass, vol, origin, dx, res, order, dt)
-    grid_v = grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kind, wall_band)
+    grid_v = grid_update(grid_mass, grid_mom, dt, gravity, drag, mass_threshold, wall_kind, wall_band, tiles)
     v_new, C_new = g2p(grid_v, x, origin, dx, order)
     x_new = x + dt * v_new
     if clamp:
         lo_m, hi_m = margins(order)
         slack = 1e-3
+        res_box = [res[0] // tiles, *res[1:]]
         lo = torch.as_tensor([o + (lo_m + slack) * dx for o in origin], dtype=x.dtype, device=x.device)
         hi = torch.as_tensor(
-            [o + (r - hi_m - slack) * dx for o, r in zip(origin, res)], dtype=x.dtype, device=x.device
+            [o + (r - hi_m - slack) * dx for o, r in zip(origin, res_box)], dtype=x.dtype, device=x.device
         )
+        if tiles > 1:
+            # Each particle's box is its own tile's (the tile of its position at the start of the step).
+            width0 = res_box[0] * dx
+            shift = torch.floor((x[:, 0].detach() - origin[0]) / width0) * width0
+            lo = lo + torch.nn.functional.pad(shift[:, None], (0, x.shape[1] - 1))
+            hi = hi + torch.nn.functional.pad(shift[:, None], (0, x.shape[1] - 1))
         x_new = torch.maximum(torch.minimum(x_new, hi), lo)
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
     F_new = (eye + dt * C_new) @ F

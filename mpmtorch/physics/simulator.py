@@ -266,6 +266,10 @@ class Simulator(nn.Module):
         self.min_J = float(min_J)
         self._wall_kind, self._wall_band = self.walls.kernel_args(grid.dim)
         self._domain_cache = {}  # (dtype, device) -> (lo [2], hi [2]): the box where a stencil fits
+        # Batched scenes (mpmtorch.BatchedScenes sets these on its own tiled simulator): the grid holds `tiles`
+        # scenes back to back along axis 0, and _scene_shift [N, D] moves each particle's box to its scene's tile.
+        self.tiles = 1
+        self._scene_shift: Optional[torch.Tensor] = None
 
     # ------------------------------------------------------------------------------------------------ nn.Module
 
@@ -447,7 +451,7 @@ class Simulator(nn.Module):
         if params is None:
             params = body.substep_params = SubstepParams.build(
                 self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
-                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp")
+                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self.tiles)
         x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
                                       backend=self.backend)
         plastic = state.plastic
@@ -657,15 +661,21 @@ class Simulator(nn.Module):
         return State(*outs[:4], plastic=dict(zip(names, outs[4:]))), body_out
 
     def _domain(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(lo [2], hi [2]) in x's dtype and device: a particle is inside iff lo <= x < hi on every axis."""
+        """(lo [D], hi [D]) in x's dtype and device: a particle is inside iff lo <= x < hi on every axis. With tiled
+        scenes, [N, D]: each particle's own scene's box, so a particle that leaves its tile is outside."""
         key = (x.dtype, x.device)
         if key not in self._domain_cache:
             lo_m, hi_m = margins(self.order)
+            res = (self.grid.res[0] // self.tiles, *self.grid.res[1:])
             lo = torch.tensor([o + lo_m * self.grid.dx for o in self.grid.origin], dtype=x.dtype, device=x.device)
-            hi = torch.tensor([o + (r - hi_m) * self.grid.dx for o, r in zip(self.grid.origin, self.grid.res)],
+            hi = torch.tensor([o + (r - hi_m) * self.grid.dx for o, r in zip(self.grid.origin, res)],
                               dtype=x.dtype, device=x.device)
             self._domain_cache[key] = (lo, hi)
-        return self._domain_cache[key]
+        lo, hi = self._domain_cache[key]
+        if self.tiles > 1:
+            shift = self._scene_shift.to(x.dtype)
+            return lo + shift, hi + shift
+        return lo, hi
 
     def _check_inside(self, state: State, step: int, last_good: State) -> None:
         x = state.x.detach()
@@ -673,8 +683,13 @@ class Simulator(nn.Module):
         bad = ~((x >= lo) & (x < hi)).all(dim=1)
         if bool(bad.any()):
             p = int(torch.nonzero(bad)[0])
-            raise OutOfDomainError(f"step {step}: particle {p} left the grid in this step, to x = "
+            where = "the grid" if self.tiles == 1 else "its scene's grid (tile)"
+            raise OutOfDomainError(f"step {step}: {self.describe_particle(p)} left {where} in this step, to x = "
                                    f"{tuple(x[p].tolist())} (out_of_domain='error')", step, "x", last_good.detach())
+
+    def describe_particle(self, p: int) -> str:
+        """How errors name particle p ("particle p"; BatchedScenes' tiled simulator names the scene too)."""
+        return f"particle {p}"
 
 
 class _PendingChecks:

@@ -71,6 +71,9 @@ struct GridSpec {
   T dx;
   T inv_dx;
   int64_t res[D];
+  // Batched scenes (the substep ops' `tiles`): nodes per scene along axis 0, the scenes' grids laid back to back
+  // along that axis; 0 for one scene. Only the position clamp reads it (advect.h): stencils index the whole grid.
+  int64_t tile_rows = 0;
   MPM_HOST_DEVICE int64_t num_nodes() const {
     int64_t n = 1;
     for (int a = 0; a < D; ++a) n *= res[a];

@@ -5,6 +5,9 @@
 // index i_a < band_lo is in the low wall, i_a >= res_a - band_hi in the high wall.
 //   sticky: v = 0.  slip: the component into the wall is removed (v_a = max(v_a, 0) at the low wall, as in
 //   mpm88 / DiffTaichi: the body may leave the wall, never enter it).
+// Batched scenes: B scenes' grids laid back to back along axis 0 (tile_rows = res_0 / B nodes each) get their walls
+// at their own faces: along axis 0 a node's wall index is i_0 mod tile_rows, against tile_rows (tile_rows = res_0
+// for one scene, where this is the plain rule).
 #pragma once
 
 #include "mpmtorch/common.h"
@@ -22,6 +25,7 @@ struct GridUpdateParams {
   int32_t wall_kind[D][2];  // [axis][0 = low, 1 = high]
   int64_t wall_band[D][2];
   int64_t res[D];
+  int64_t tile_rows;  // nodes per scene along axis 0 (res[0] for one scene)
 };
 
 // Per-component pass mask of the walls: keep[a] = false where the wall zeroed component a.
@@ -33,12 +37,14 @@ MPM_HOST_DEVICE void apply_walls(const GridUpdateParams<T, D>& p, int64_t flat, 
     idx[a] = rem % p.res[a];
     rem /= p.res[a];
   }
+  if (p.tile_rows != p.res[0]) idx[0] %= p.tile_rows;  // the node's row inside its own scene's tile
   for (int a = 0; a < D; ++a) keep[a] = true;
   for (int a = 0; a < D; ++a) {
+    const int64_t r = a == 0 ? p.tile_rows : p.res[a];
     for (int side = 0; side < 2; ++side) {
       const int32_t kind = p.wall_kind[a][side];
       if (kind == kWallNone) continue;
-      const bool in_band = side == 0 ? idx[a] < p.wall_band[a][0] : idx[a] >= p.res[a] - p.wall_band[a][1];
+      const bool in_band = side == 0 ? idx[a] < p.wall_band[a][0] : idx[a] >= r - p.wall_band[a][1];
       if (!in_band) continue;
       if (kind == kWallSticky) {
         for (int b = 0; b < D; ++b) keep[b] = false;
