@@ -56,12 +56,12 @@ def test_optimizer_over_module_parameters_changes_the_rollout():
         return (SIM.rollout(p, 10, mod).final.x - target).square().sum()
 
     opt = torch.optim.SGD(mod.parameters(), lr=1e-2)
-    before = float(loss())
+    before = float(loss().detach())
     for _ in range(3):
         opt.zero_grad()
         loss().backward()
         opt.step()
-    assert float(loss()) < before
+    assert float(loss().detach()) < before
 
 
 def test_to_moves_what_the_control_uses():

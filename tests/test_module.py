@@ -249,9 +249,8 @@ def test_host_reads_of_a_step():
 
 
 def test_module_bench_rows():
-    """The bench's rows; its compile row (eager backend here: tracing only) shows every graph break of a reference
-    step in the op layer (mpmtorch/ops: the reference twin's inside / neo-Hookean checks read on the host), none in
-    the physics layer (stress, substep call, hooks, check flags)."""
+    """The bench's rows; its compile row (eager backend here: tracing only) shows that a reference step has no
+    graph break (the reference twin's checks are assert ops while torch.compile traces) and traces fullgraph."""
     rows = host_read_rows(n_cells=16)
     assert [(r["backend"], r["check_every"]) for r in rows] == [("compiled", 1), ("compiled", 0),
                                                                 ("reference", 1), ("reference", 0)]
@@ -259,7 +258,7 @@ def test_module_bench_rows():
     rows += compile_rows(n_cells=16, steps=2, repeats=1, backend="eager")
     c = rows[-1]
     assert c["name"] == "compile_step" and c["forward_eager_ms"] > 0 and c["forward_backward_compiled_ms"] > 0
-    assert c["break_at"] and all(loc.startswith("mpmtorch/ops/") for loc in c["break_at"]), c["break_at"]
+    assert c["break_at"] == [] and c["graph_breaks"] == 0 and c["fullgraph"] == "yes", c
     assert "compile step" in format_table(rows)
 
 
@@ -275,10 +274,9 @@ def _prepared(backend: str):
 
 @pytest.mark.parametrize("backend", ["reference", "compiled"])
 def test_a_step_compiles_fullgraph(backend):
-    """fullgraph=True needs a step with no host read and ops dynamo can trace. Skipped, with the reason, while the
-    op layer has either: the reference twin checks inside / neo-Hookean J on the host; before core-ops the compiled
-    path's autograd.Function entered the private torch._C._AutoDispatchBelowAutograd (with core-ops' one autograd
-    registration per op the compiled variant passes: checked on a trial merge)."""
+    """fullgraph=True: a step (stress, substep, torch-stress network, check flags) with no host read and no graph
+    break. The compiled ops are opaque to dynamo (fake kernels); the reference twin's checks become assert ops while
+    torch.compile traces (mpmtorch/ops/reference.py)."""
     import torch._dynamo
 
     sim, b, s = _prepared(backend)
@@ -287,26 +285,43 @@ def test_a_step_compiles_fullgraph(backend):
     try:
         compiled = torch.compile(step, fullgraph=True, backend="eager")
         got = compiled(s.x, s.v, s.C, s.F)
-    except Exception as exc:  # noqa: BLE001
-        text = str(exc)
-        if "mpmtorch/ops/" in text.replace("\\", "/"):
-            pytest.skip(f"{backend}: the op layer is not traceable yet: {text.strip().splitlines()[0][:200]}")
-        raise
     finally:
         torch._dynamo.reset()
     for a, e in zip(got, step(s.x, s.v, s.C, s.F)):
         assert torch.equal(a, e)
 
 
+def test_a_compiled_reference_step_still_checks():
+    """Under torch.compile(fullgraph=True) a reference step's inside check is an assert op: a particle outside the
+    grid is a RuntimeError naming the op and the check (eagerly: the typed OutOfGridError naming the particle)."""
+    import torch._dynamo
+
+    from mpmtorch.ops.errors import OutOfGridError
+    sim, b, s = _prepared("reference")
+    step = step_function(sim, b)
+    x = s.x.clone()
+    x[3, 0] = -0.5
+    torch._dynamo.reset()
+    try:
+        compiled = torch.compile(step, fullgraph=True, backend="aot_eager")
+        with pytest.raises(RuntimeError, match=r"mpmtorch.reference.substep: a particle's B-spline stencil is "
+                                               r"outside the grid"):
+            compiled(x, s.v, s.C, s.F)
+    finally:
+        torch._dynamo.reset()
+    with pytest.raises(OutOfGridError, match="particle 3"):
+        step(x, s.v, s.C, s.F)
+
+
 def test_a_compiled_step_matches_eager():
-    """torch.compile (graph breaks allowed; aot_eager traces the backward too) of a reference step gives the eager
-    values and gradients, the network's parameters included."""
+    """torch.compile(fullgraph=True) (aot_eager traces the backward too) of a reference step gives the eager values
+    and gradients, the network's parameters included."""
     import torch._dynamo
 
     sim, b, s = _prepared("reference")
     step = step_function(sim, b)
     torch._dynamo.reset()
-    compiled = torch.compile(step, backend="aot_eager")
+    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
 
     def run(fn):
         x = s.x.detach().clone().requires_grad_()

@@ -84,7 +84,7 @@ def op_inputs(op: str, ps, grid: Grid, order: int, seed: int = 0, clamp: bool = 
         w = SUBSTEP_WALLS
         return (dict(x=ps.x, v=ps.v, C=ps.C, F=ps.F, stress=ps.stress, mass=ps.mass, vol=ps.vol),
                 (origin, dx, res, order, DT, w["gravity"], w["drag"], w["mass_threshold"], w["wall_kind"],
-                 w["wall_band"], clamp))
+                 w["wall_band"], clamp, 1))
     raise AssertionError(op)
 
 
@@ -174,7 +174,7 @@ def test_substep_clamp_matches_reference(order, dtype):
     ps.v = (torch.sign(xi - centre) * 0.05 * grid.dx / DT).to(dtype)
     ps.C = ps.C * 0
     tensors, params = op_inputs("substep", ps, grid, order, clamp=True)
-    params = params[:5] + ([0.0, 0.0], 0.0, 1e-9, [0, 0, 0, 0], [0, 0, 0, 0], True)
+    params = params[:5] + ([0.0, 0.0], 0.0, 1e-9, [0, 0, 0, 0], [0, 0, 0, 0], True, 1)
     out_c, grad_c = forward_backward("substep", "ops", "compiled", tensors, params)
     out_r, grad_r = forward_backward("substep", "ops", "reference", tensors, params)
     x_new = out_c[0].double()
@@ -286,7 +286,7 @@ def test_gradcheck_substep_clamped(order):
     ps.v = torch.sign(xi - centre) * 0.05 * grid.dx / DT
     ps.C = ps.C * 0.1
     tensors, params = op_inputs("substep", ps, grid, order, clamp=True)
-    params = params[:5] + ([0.0, 0.0], 0.0, 1e-9, [0, 0, 0, 0], [0, 0, 0, 0], True)
+    params = params[:5] + ([0.0, 0.0], 0.0, 1e-9, [0, 0, 0, 0], [0, 0, 0, 0], True, 1)
     names = DIFF_INPUTS["substep"]
 
     def fn(*diff):

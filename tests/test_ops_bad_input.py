@@ -40,7 +40,7 @@ def valid_kwargs(op: str, n: int = N, seed: int = 0, dtype=torch.float64) -> dic
     if op == "substep":
         return dict(x=ps.x, v=ps.v, C=ps.C, F=ps.F, stress=ps.stress, mass=ps.mass, vol=ps.vol, **grid,
                     res=list(g.res), order=ORDER, dt=1e-3, gravity=[0.0, -9.8], drag=0.0, mass_threshold=1e-9,
-                    wall_kind=[2, 2, 1, 1], wall_band=[2, 2, 2, 2], clamp=False)
+                    wall_kind=[2, 2, 1, 1], wall_band=[2, 2, 2, 2], clamp=False, tiles=1)
     raise AssertionError(op)
 
 

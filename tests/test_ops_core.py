@@ -289,13 +289,14 @@ def test_registered_ops_refuse_what_the_wrappers_refuse(op, name, value, fragmen
 
 
 def test_substep_params_builds_the_schema_tail_once():
-    tail = ([0.0, 0.0], 0.0625, [17, 17], 2, 1e-4, [0.0, -9.8], 0.0, 1e-9, [1, 1, 1, 1], [3, 3, 3, 3], True)
+    tail = ([0.0, 0.0], 0.0625, [17, 17], 2, 1e-4, [0.0, -9.8], 0.0, 1e-9, [1, 1, 1, 1], [3, 3, 3, 3], True, 1)
     params = SubstepParams.build(*tail)
     assert params.args() == tail and params.args() is params.args()
     assert params.dim == 2 and params.grid.res == (17, 17) and params.update.gravity == (0.0, -9.8)
     schema = torch.ops.mpmtorch.substep.default._schema
     assert [a.name for a in schema.arguments[7:]] == ["origin", "dx", "res", "order", "dt", "gravity", "drag",
-                                                     "mass_threshold", "wall_kind", "wall_band", "clamp"]
+                                                     "mass_threshold", "wall_kind", "wall_band", "clamp",
+                                                     "tiles"]
     with pytest.raises(ValueError, match=r"mpmtorch\.substep: drag must satisfy"):
         SubstepParams.build(*tail[:6], 1e5, *tail[7:])
     # The fake kernels and the twin take the same tail.
