@@ -52,27 +52,38 @@ struct SubstepArgs {
 };
 
 // With tiled scenes, every particle's stencil must lie inside one tile along axis 0: a stencil across a tile face
-// would couple two scenes. The kernels check the whole grid; this checks the tiles (computed as the kernels' Stencil
-// computes its base node, in x's dtype), raising the out-of-grid status of the first such particle.
-template <int Order>
-void check_inside_tiles(const char* op, const at::Tensor& x, c10::ArrayRef<double> origin, double dx,
-                        int64_t tile_rows) {
-  const at::Tensor xi = (x.select(1, 0) - origin[0]) * (1.0 / dx);
-  const at::Tensor base = Order == 2 ? at::floor(xi - 0.5) : at::floor(xi) - 1.0;
-  const at::Tensor in_tile = at::remainder(base, static_cast<double>(tile_rows));
-  // Non-finite positions are left to the kernels (they name them non_finite_input).
-  const at::Tensor bad = at::isfinite(xi) & (in_tile > static_cast<double>(tile_rows - BSpline<Order>::kWidth));
-  const at::Tensor first = at::argmax(bad.to(at::kByte));
-  if (bad.any().item<bool>()) raise_status(op, Status::at(StatusKind::kOutOfGrid, StatusArg::kX, first.item<int64_t>()), x);
+// would couple two scenes. The kernels check the whole grid; this checks the tiles, computing the stencil's base node
+// as the kernels' Stencil::build does (in T), and raises the out-of-grid status of the first such particle.
+// Positions outside the whole grid or not finite are left to the kernels, which name them.
+template <typename T, int Order>
+int64_t first_across_tiles(const T* x, int64_t n, int64_t D, T origin0, T inv_dx, int64_t res0, int64_t rows) {
+  for (int64_t p = 0; p < n; ++p) {
+    const T xi = (x[p * D] - origin0) * inv_dx;
+    if (!(xi >= T(0) && xi < T(res0))) continue;
+    int64_t in_tile = BSpline<Order>::base(xi) % rows;
+    if (in_tile < 0) in_tile += rows;
+    if (in_tile > rows - BSpline<Order>::kWidth) return p;
+  }
+  return -1;
 }
 
-inline void check_tiles(const char* op, const SubstepArgs& a, const at::Tensor& x) {
+template <typename T, int Order>
+void check_tiles(const char* op, const SubstepArgs& a, const at::Tensor& x) {
   if (a.tiles == 1 || x.size(0) == 0) return;
-  if (a.order == 2) {
-    check_inside_tiles<2>(op, x, a.origin, a.dx, a.res[0] / a.tiles);
-  } else {
-    check_inside_tiles<3>(op, x, a.origin, a.dx, a.res[0] / a.tiles);
+  const int64_t rows = a.res[0] / a.tiles, D = x.size(1);
+  const T origin0 = static_cast<T>(a.origin[0]), inv_dx = static_cast<T>(1.0 / a.dx);
+  int64_t bad = -1;
+  if (x.is_cpu()) {
+    bad = first_across_tiles<T, Order>(x.data_ptr<T>(), x.size(0), D, origin0, inv_dx, a.res[0], rows);
+  } else {  // the same rule in tensor ops, on the device (one host read)
+    const at::Tensor xi = (x.select(1, 0) - origin0) * inv_dx;
+    const at::Tensor base = Order == 2 ? at::floor(xi - 0.5) : at::floor(xi) - 1.0;
+    const at::Tensor in_grid = (xi >= 0) & (xi < static_cast<double>(a.res[0]));
+    const at::Tensor across = in_grid & (at::remainder(base, static_cast<double>(rows)) >
+                                         static_cast<double>(rows - BSpline<Order>::kWidth));
+    if (across.any().item<bool>()) bad = at::argmax(across.to(at::kByte)).item<int64_t>();
   }
+  if (bad >= 0) raise_status(op, Status::at(StatusKind::kOutOfGrid, StatusArg::kX, bad), x);
 }
 
 inline void check_substep_inputs(const char* op, const at::Tensor& x, const at::Tensor& v, const at::Tensor& C,
@@ -96,13 +107,13 @@ struct SubstepOps {
     const int64_t D = check_positions(op, x);
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
-    check_tiles(op, a, x);
     const auto guard = B::guard(x);
     auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C), F_new = at::empty_like(F);
     if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+      check_tiles<T, kO>(op, a, x);
       const auto g = a.template grid<T, kD>(op);
       const SubstepOutputs<T, kD> out{x_new.data_ptr<T>(), v_new.data_ptr<T>(), C_new.data_ptr<T>(),
                                       F_new.data_ptr<T>()};
@@ -153,6 +164,7 @@ struct SubstepOps {
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+      check_tiles<T, kO>(op, a, x);
       const auto g = a.template grid<T, kD>(op);
       const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
       const P2GGrads<T, kD> out{gx.data_ptr<T>(),   gv.data_ptr<T>(), gC.data_ptr<T>(),
