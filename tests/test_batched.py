@@ -227,3 +227,14 @@ def test_batched_scene_module_conventions():
     g_1 = torch.autograd.grad(_loss([sim(p, 10) for p in scenes]), params)
     for a, e in zip(g_b, g_1):
         assert (a - e).abs().max() <= TOL * max(1.0, e.abs().max())
+
+
+def test_batched_bench_rows():
+    """The benchmark's rows (tiny: B = 1, 2; 2 steps): the keys the README's table reads, positive times."""
+    from mpmtorch.bench.batched import batched_rows, format_table
+    rows = batched_rows(batches=(1, 2), n_cells=16, steps=2, repeats=1)
+    assert [r["B"] for r in rows] == [1, 2] and all(r["name"] == "batched_scenes" for r in rows)
+    for r in rows:
+        assert r["forward_loop_ms"] > 0 and r["forward_batched_cpu_ms"] > 0 and r["goal_speedup"] == r["B"] / 2
+        assert r["forward_backward_speedup"] > 0 and r["per_scene_step_us_batched"] > 0
+    assert "goal B/2" in format_table(rows)

@@ -34,14 +34,15 @@ from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
 from .meters import median_ms
-from .scenes import E_DEFAULT, disk_particles
+from .scenes import DISK_RADIUS, disk_particles
 
 DEFAULT_BATCHES = (1, 4, 16, 64, 256)
 
 
-def scenes_for(B: int, n_cells: int, dtype: torch.dtype) -> tuple[Simulator, list[Particles]]:
+def scenes_for(B: int, n_cells: int, dtype: torch.dtype,
+               radius: float = DISK_RADIUS) -> tuple[Simulator, list[Particles]]:
     """The simulator and B distinct disks (see the module docstring)."""
-    grid, body = disk_particles(n_cells, dtype=dtype)
+    grid, body = disk_particles(n_cells, radius=radius, dtype=dtype)
     scenes = []
     gen = torch.Generator().manual_seed(0)
     for b in range(B):
@@ -67,14 +68,15 @@ def _leaf(p: Particles) -> Particles:
 
 
 def batched_rows(batches: Sequence[int] = DEFAULT_BATCHES, n_cells: int = 32, steps: int = 50, repeats: int = 3,
-                 dtype: torch.dtype = torch.float32, threads: Optional[int] = None) -> list[dict]:
+                 dtype: torch.dtype = torch.float32, threads: Optional[int] = None,
+                 radius: float = DISK_RADIUS) -> list[dict]:
     old_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
     rows = []
     try:
         for B in batches:
-            sim, scenes = scenes_for(int(B), n_cells, dtype)
+            sim, scenes = scenes_for(int(B), n_cells, dtype, radius)
             batch = BatchedScenes(sim)
             wx, wF = _weights(scenes[0].n, dtype)
 
@@ -103,7 +105,8 @@ def batched_rows(batches: Sequence[int] = DEFAULT_BATCHES, n_cells: int = 32, st
             fbat, fbat_cpu = median_ms(batched_forward, repeats)
             bl, bl_cpu = median_ms(loop_forward_backward, repeats)
             bbat, bbat_cpu = median_ms(batched_forward_backward, repeats)
-            rows.append({"name": "batched_scenes", "B": int(B), "grid": n_cells, "n_particles": scenes[0].n,
+            rows.append({"name": "batched_scenes", "B": int(B), "grid": n_cells, "radius": radius,
+                         "n_particles": scenes[0].n,
                          "steps": steps, "dtype": str(dtype).replace("torch.", ""),
                          "threads": torch.get_num_threads(), "repeats": repeats,
                          "forward_loop_ms": fl, "forward_batched_ms": fbat, "forward_speedup": fl / fbat,
@@ -145,10 +148,11 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    ap.add_argument("--radius", type=float, default=DISK_RADIUS, help="disk radius (world units, grid [0, 1]^2)")
     ap.add_argument("--json", action="store_true", help="one JSON object per row")
     args = ap.parse_args(argv)
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
-    rows = batched_rows(args.batches, args.grid, args.steps, args.repeats, dtype, args.threads)
+    rows = batched_rows(args.batches, args.grid, args.steps, args.repeats, dtype, args.threads, args.radius)
     if args.json:
         for r in rows:
             print(json.dumps(r))
