@@ -34,6 +34,7 @@ from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
 from .meters import median_ms
+from .step import _loss_weights
 from .scenes import DISK_RADIUS, disk_particles
 
 DEFAULT_BATCHES = (1, 4, 16, 64, 256)
@@ -56,12 +57,6 @@ def scenes_for(B: int, n_cells: int, dtype: torch.dtype,
     return sim, scenes
 
 
-def _weights(n: int, dtype: torch.dtype):
-    gen = torch.Generator().manual_seed(1)
-    return (torch.randn(n, 2, generator=gen, dtype=torch.float64).to(dtype),
-            torch.randn(n, 2, 2, generator=gen, dtype=torch.float64).to(dtype))
-
-
 def _leaf(p: Particles) -> Particles:
     return Particles(x=p.x.detach().clone().requires_grad_(), mass=p.mass, vol=p.vol, E=p.E, nu=p.nu,
                      material=p.material, v=p.v)
@@ -78,7 +73,7 @@ def batched_rows(batches: Sequence[int] = DEFAULT_BATCHES, n_cells: int = 32, st
         for B in batches:
             sim, scenes = scenes_for(int(B), n_cells, dtype, radius)
             batch = BatchedScenes(sim)
-            wx, wF = _weights(scenes[0].n, dtype)
+            wx, wF = _loss_weights(scenes[0])
 
             def loop_forward():
                 with torch.no_grad():

@@ -96,7 +96,7 @@ class BatchedScenes(nn.Module):
                                     walls=sim.walls, order=sim.order, out_of_domain=sim.out_of_domain,
                                     backend=sim.backend, check_finite=sim.check_finite, dt_policy=sim.dt_policy,
                                     mass_threshold=sim.mass_threshold, min_J=sim.min_J, check_every=sim.check_every)
-            tiled.tiles = B
+            tiled._tiles = B
             self._tiled_cache = {key: tiled}  # the last layout only: a batch size is usually fixed
         return tiled
 
@@ -143,12 +143,8 @@ class BatchedScenes(nn.Module):
         shifts = self.shifts(B, scenes[0].x)
         sizes = [p.n for p in scenes]
         shift = torch.repeat_interleave(shifts, torch.tensor(sizes, device=shifts.device), dim=0)
-        joined = scenes[0]
-        for p in scenes[1:]:
-            joined = joined.cat(p)
         starts = tuple(int(s) for s in torch.tensor([0] + sizes[:-1]).cumsum(0))
-        return Particles(x=joined.x + shift, mass=joined.mass, vol=joined.vol, E=joined.E, nu=joined.nu,
-                         material=joined.material, v=joined.v, F=joined.F, C=joined.C, color=joined.color), shift, starts
+        return _cat_particles(scenes, shift), shift, starts
 
     def _combine_states(self, tiled: Simulator, states: Sequence[State], shift: torch.Tensor,
                         particles: Particles) -> State:
@@ -200,6 +196,26 @@ class BatchedScenes(nn.Module):
     def forward(self, scenes: Sequence[Particles], steps: int, controls=None, **options) -> list:
         """The final State of every scene after ``steps`` steps (see :meth:`rollout`)."""
         return self.rollout(scenes, steps, controls, **options).finals
+
+
+def _cat_particles(scenes: Sequence[Particles], shift: torch.Tensor) -> Particles:
+    """The scenes' particles as one set, positions shifted into their tiles: one cat per field (differentiable).
+    Optional fields (v, F, C, color) take their defaults where a scene lacks them."""
+    D = scenes[0].x.shape[1]
+
+    def field(name, default):
+        parts = [getattr(p, name) for p in scenes]
+        if all(t is None for t in parts):
+            return None
+        return torch.cat([default(p) if t is None else t for p, t in zip(scenes, parts)]).contiguous()
+
+    eye = lambda p: torch.eye(D, dtype=p.dtype, device=p.x.device).expand(p.n, D, D)  # noqa: E731
+    return Particles(
+        x=(torch.cat([p.x for p in scenes]) + shift).contiguous(),
+        mass=field("mass", None), vol=field("vol", None), E=field("E", None), nu=field("nu", None),
+        material=field("material", None),
+        v=field("v", lambda p: torch.zeros_like(p.x)), F=field("F", eye),
+        C=field("C", lambda p: p.x.new_zeros(p.n, D, D)), color=field("color", lambda p: p.x.new_ones(p.n, 3)))
 
 
 def _merge_controls(controls, scenes: Sequence[Particles]):

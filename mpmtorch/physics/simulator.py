@@ -268,7 +268,7 @@ class Simulator(nn.Module):
         self._domain_cache = {}  # (dtype, device) -> (lo [2], hi [2]): the box where a stencil fits
         # Batched scenes (mpmtorch.BatchedScenes sets these on its own tiled simulator): the grid holds `tiles`
         # scenes back to back along axis 0, and _scene_shift [N, D] moves each particle's box to its scene's tile.
-        self.tiles = 1
+        self._tiles = 1
         self._scene_shift: Optional[torch.Tensor] = None
 
     # ------------------------------------------------------------------------------------------------ nn.Module
@@ -451,7 +451,7 @@ class Simulator(nn.Module):
         if params is None:
             params = body.substep_params = SubstepParams.build(
                 self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
-                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self.tiles)
+                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self._tiles)
         x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
                                       backend=self.backend)
         plastic = state.plastic
@@ -666,13 +666,13 @@ class Simulator(nn.Module):
         key = (x.dtype, x.device)
         if key not in self._domain_cache:
             lo_m, hi_m = margins(self.order)
-            res = (self.grid.res[0] // self.tiles, *self.grid.res[1:])
+            res = (self.grid.res[0] // self._tiles, *self.grid.res[1:])
             lo = torch.tensor([o + lo_m * self.grid.dx for o in self.grid.origin], dtype=x.dtype, device=x.device)
             hi = torch.tensor([o + (r - hi_m) * self.grid.dx for o, r in zip(self.grid.origin, res)],
                               dtype=x.dtype, device=x.device)
             self._domain_cache[key] = (lo, hi)
         lo, hi = self._domain_cache[key]
-        if self.tiles > 1:
+        if self._tiles > 1:
             shift = self._scene_shift.to(x.dtype)
             return lo + shift, hi + shift
         return lo, hi
@@ -683,7 +683,7 @@ class Simulator(nn.Module):
         bad = ~((x >= lo) & (x < hi)).all(dim=1)
         if bool(bad.any()):
             p = int(torch.nonzero(bad)[0])
-            where = "the grid" if self.tiles == 1 else "its scene's grid (tile)"
+            where = "the grid" if self._tiles == 1 else "its scene's grid (tile)"
             raise OutOfDomainError(f"step {step}: {self.describe_particle(p)} left {where} in this step, to x = "
                                    f"{tuple(x[p].tolist())} (out_of_domain='error')", step, "x", last_good.detach())
 
