@@ -238,3 +238,38 @@ def test_batched_bench_rows():
         assert r["forward_loop_ms"] > 0 and r["forward_batched_cpu_ms"] > 0 and r["goal_speedup"] == r["B"] / 2
         assert r["forward_backward_speedup"] > 0 and r["per_scene_step_us_batched"] > 0
     assert "goal B/2" in format_table(rows)
+
+
+def _tiled_op_inputs(seed=0):
+    """Two 17-node tiles along axis 0, three particles in each (near the sticky walls), float64."""
+    gen = torch.Generator().manual_seed(seed)
+    dx = 1.0 / 16
+    local = torch.tensor([[0.2, 0.3], [0.5, 0.5], [0.78, 0.7]], dtype=f64)
+    x = torch.cat([local, local + torch.tensor([17 * dx, 0.0], dtype=f64)])
+    n = x.shape[0]
+    tensors = (x, torch.randn(n, 2, dtype=f64, generator=gen), 0.3 * torch.randn(n, 2, 2, dtype=f64, generator=gen),
+               torch.eye(2, dtype=f64) + 0.1 * torch.randn(n, 2, 2, dtype=f64, generator=gen),
+               torch.randn(n, 2, 2, dtype=f64, generator=gen), 0.5 + torch.rand(n, dtype=f64, generator=gen),
+               0.5 + torch.rand(n, dtype=f64, generator=gen))
+    tail = ([0.0, 0.0], dx, [34, 17], 2, 1e-3, [0.0, -9.8], 0.5, 1e-9, [2, 2, 2, 2], [4, 4, 4, 4], False, 2)
+    return tensors, tail
+
+
+def test_tiled_substep_opcheck_and_gradcheck():
+    """The substep op with tiles = 2: schema, fake kernel and autograd registration (opcheck), its hand-written
+    backward against finite differences (float64 gradcheck; sticky walls 4 nodes thick act on both tiles), and the
+    same values as the two tiles run as separate one-scene calls."""
+    tensors, tail = _tiled_op_inputs()
+    torch.library.opcheck(torch.ops.mpmtorch.substep.default, (*tensors, *tail))
+    leaves = tuple(t.clone().requires_grad_() for t in tensors)
+    assert torch.autograd.gradcheck(lambda *ts: mpmtorch.substep(*ts, *tail), leaves, eps=1e-6, atol=1e-8)
+    both = mpmtorch.substep(*tensors, *tail)
+    single_tail = (tail[0], tail[1], [17, 17], *tail[3:11], 1)
+    shift = torch.tensor([17 / 16, 0.0], dtype=f64)
+    for b, sl in enumerate((slice(0, 3), slice(3, 6))):
+        ts = [t[sl].contiguous() for t in tensors]
+        ts[0] = (ts[0] - b * shift).contiguous()
+        one = mpmtorch.substep(*ts, *single_tail)
+        assert (both[0][sl] - b * shift - one[0]).abs().max() < TOL
+        for k in (1, 2, 3):
+            assert (both[k][sl] - one[k]).abs().max() < TOL
