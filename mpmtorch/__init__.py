@@ -42,7 +42,8 @@ from .physics.stability import NonFiniteError, OutOfDomainError, SimulationError
 __version__ = "0.1.0"
 
 __all__ = [
-    "BACKENDS", "BatchedRollout", "BatchedScenes", "CONTROL_MODES", "Body", "Control", "ControlModule", "ControlSchedule", "Controls", "FControl", "FixedCorotated",
+    "BACKENDS", "BatchedRollout", "BatchedScenes", "CONTROL_MODES", "Body", "Control", "ControlModule",
+    "ControlSchedule", "Controls", "FControl", "FixedCorotated",
     "Fluid", "Grid", "Material", "MaterialControl", "NeoHookean", "NonFiniteError", "OutOfDomainError", "Particles",
     "Rollout", "SimulationError", "Simulator", "Snow", "StabilityWarning", "State", "TorchStress", "Wall", "Walls",
     "apply_control", "cfl_dt", "g2p", "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "substep",

@@ -10,7 +10,6 @@ one grid-mass threshold.
 
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch
@@ -273,3 +272,18 @@ def test_tiled_substep_opcheck_and_gradcheck():
         assert (both[0][sl] - b * shift - one[0]).abs().max() < TOL
         for k in (1, 2, 3):
             assert (both[k][sl] - one[k]).abs().max() < TOL
+
+
+def test_simulator_over_a_list_of_scenes():
+    """sim([scene, ...], T, controls) is the batch: one final State per scene; the simulator's state_dict and
+    deepcopy are unaffected by the batch it keeps."""
+    import copy
+    sim = simulator(Walls.all("slip", 3))
+    scenes = scenes_2d()
+    keys = set(sim.state_dict())
+    finals = sim(scenes, 10, [FControl.every(5, 10, p.n, dtype=f64, requires_grad=False) for p in scenes])
+    assert len(finals) == 3 and all(f.n == p.n for f, p in zip(finals, scenes))
+    assert (finals[2].x - sim(scenes[2], 10).x).abs().max() < TOL
+    assert set(sim.state_dict()) == keys
+    twin = copy.deepcopy(sim)
+    assert (twin(scenes, 10)[0].x - finals[0].x).abs().max() < TOL

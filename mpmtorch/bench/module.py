@@ -9,7 +9,8 @@ Rows (``python -m mpmtorch.bench.module --json``: one JSON object per row, other
                       of a 2T-step rollout minus those of a T-step one, / T), and where: "file:line" -> count per step
   name="compile_step" a step of the step benchmark's disk (mpmtorch.bench.scenes) with the reference backend (or
                       ``--sim-backends compiled``), eager vs ``torch.compile`` (inductor; both backends' steps trace
-                      as one graph: the reference twin's checks are assert ops while tracing): compile_s (the first call),
+                      as one graph: the reference twin's checks are assert ops while tracing): compile_s (the first
+                      call),
                       eager_ms / compiled_ms per step, forward (no_grad) and forward + backward, speedup = eager /
                       compiled, graphs and graph_breaks (torch._dynamo.explain), break_at: the source lines where the
                       graph breaks, fullgraph: whether ``fullgraph=True`` traces, and if not, why (its first line)

@@ -5,4 +5,5 @@ from .material_control import MaterialControl
 from .mass_control import MassControl
 from .module import ControlModule
 
-__all__ = ["CONTROL_MODES", "Control", "ControlSchedule", "ControlModule", "Controls", "FControl", "MassControl", "MaterialControl", "apply_control"]
+__all__ = ["CONTROL_MODES", "Control", "ControlModule", "ControlSchedule", "Controls", "FControl", "MassControl",
+           "MaterialControl", "apply_control"]

@@ -86,7 +86,7 @@ def _tiled_rule(op, n_tensors: int, x_index: int, shift_outputs: tuple[int, ...]
         tensors, tail = args[:n_tensors], list(args[n_tensors:])
         if len(tail) == 11:  # tiles left at its schema default (the dispatcher drops trailing defaults)
             tail.append(1)
-        origin, dx, res, tiles = tail[0], tail[1], list(tail[2]), tail[11]
+        dx, res, tiles = tail[1], list(tail[2]), tail[11]
         x = tensors[x_index]
         shift = torch.zeros(B, 1, x.shape[-1], dtype=x.dtype, device=x.device)
         shift[:, 0, 0] = torch.arange(B, dtype=x.dtype, device=x.device) * (res[0] * dx)

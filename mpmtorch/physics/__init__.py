@@ -8,7 +8,8 @@ from .batched import BatchedRollout, BatchedScenes
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, StabilityWarning, cfl_dt
 
 __all__ = [
-    "BatchedRollout", "BatchedScenes", "Body", "FixedCorotated", "Fluid", "Grid", "Material", "NeoHookean", "NonFiniteError", "OutOfDomainError",
+    "BatchedRollout", "BatchedScenes", "Body", "FixedCorotated",
+    "Fluid", "Grid", "Material", "NeoHookean", "NonFiniteError", "OutOfDomainError",
     "Particles", "Rollout", "SimulationError", "Simulator", "Snow", "StabilityWarning", "State", "StepControl",
     "TorchStress", "Wall", "Walls", "cfl_dt", "lame_parameters",
 ]

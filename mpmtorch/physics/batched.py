@@ -131,9 +131,9 @@ class BatchedScenes(nn.Module):
         if bool(bad.any()):
             p = int(torch.nonzero(bad)[0])
             lo_m, hi_m = margins(tiled.order)
+            local = tuple((x[p] - tiled._scene_shift[p].to(x.dtype)).tolist())
             raise ValueError(f"BatchedScenes: {tiled.describe_particle(p)} starts outside its grid, at x = "
-                             f"{tuple((x[p] - tiled._scene_shift[p].to(x.dtype)).tolist())} in its scene's coordinates (its "
-                             f"stencil must fit: {lo_m:g} <= (x - origin) / dx < res - {hi_m:g} on every axis); "
+                             f"{local} in its scene's coordinates (its stencil must fit: {lo_m:g} <= (x - origin) / dx < res - {hi_m:g} on every axis); "
                              f"every scene's particles must lie inside the simulator's grid")
 
     def combine(self, scenes: Sequence[Particles]) -> tuple[Particles, torch.Tensor, tuple[int, ...]]:

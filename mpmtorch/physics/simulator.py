@@ -280,7 +280,19 @@ class Simulator(nn.Module):
         particles_or_state: Particles (start from their initial state), or a State to continue from; then
             ``particles=`` gives the per-particle constants (mass, vol, E, nu, material).
         controls and ``options`` (start_step, checkpoint_every, keep, record_every, on_step) as in :meth:`rollout`;
-        use :meth:`rollout` for the kept states and frames. Differentiable like a rollout."""
+        use :meth:`rollout` for the kept states and frames. Differentiable like a rollout.
+        A list of Particles is a batch of independent scenes (mpmtorch.BatchedScenes): one final State per scene,
+        ``controls`` then one control per scene (or None)."""
+        if isinstance(particles_or_state, (list, tuple)):
+            if particles is not None:
+                raise TypeError("Simulator.forward: particles= is only for a start from a State")
+            batch = self.__dict__.get("_batched")
+            if batch is None:
+                from .batched import BatchedScenes  # batched.py builds on this module
+
+                batch = BatchedScenes(self)
+                object.__setattr__(self, "_batched", batch)  # not a submodule: it holds this simulator
+            return batch(particles_or_state, steps, controls, **options)
         if isinstance(particles_or_state, State):
             if particles is None:
                 raise TypeError("Simulator.forward: starting from a State needs particles= (their per-particle "
