@@ -47,7 +47,8 @@ class MassControl(Control):
         if not self.controls:
             raise ValueError("MassControl: needs at least one control step")
         # segments: the particle counts of scenes concatenated by :meth:`concatenate`; conserve keeps each scene's
-        # total (a softmax per segment). None: one scene.
+        # total (a softmax per segment). None: one scene. A concatenated control lives for one batched rollout, so
+        # state_dict does not carry segments (checkpoints store each scene's own control).
         self.segments = None if segments is None else [int(n) for n in segments]
         if self.segments is not None and sum(self.segments) != mass0.shape[0]:
             raise ValueError(f"MassControl: segments {self.segments} must add up to the {mass0.shape[0]} particles")
