@@ -30,16 +30,61 @@ struct SubstepArgs {
   c10::ArrayRef<int64_t> wall_kind;
   c10::ArrayRef<int64_t> wall_band;
   bool clamp;
+  int64_t tiles;  // independent scenes laid back to back along axis 0 (res[0] / tiles nodes each); 1: one scene
 
   void check(const char* op, int64_t D) const {
     check_grid_args(op, origin, dx, res, order, D);
     check_grid_update_args(op, D, dt, gravity, drag, mass_threshold, wall_kind, wall_band);
+    TORCH_CHECK_VALUE(tiles >= 1 && res[0] % tiles == 0 && res[0] / tiles >= order + 1, op,
+                      ": tiles must be >= 1 and divide res[0] into scenes of at least ", order + 1,
+                      " nodes (the stencil width), got tiles ", tiles, " with res ", res);
   }
   template <typename T, int D>
   GridUpdateParams<T, D> grid_update() const {
-    return make_grid_update_params<T, D>(dt, gravity, drag, mass_threshold, wall_kind, wall_band, res);
+    return make_grid_update_params<T, D>(dt, gravity, drag, mass_threshold, wall_kind, wall_band, res, tiles);
+  }
+  template <typename T, int D>
+  GridSpec<T, D> grid(const char* op) const {
+    GridSpec<T, D> g = make_grid_spec<T, D>(op, origin, dx, res);
+    if (tiles > 1) g.tile_rows = res[0] / tiles;
+    return g;
   }
 };
+
+// With tiled scenes, every particle's stencil must lie inside one tile along axis 0: a stencil across a tile face
+// would couple two scenes. The kernels check the whole grid; this checks the tiles, computing the stencil's base node
+// as the kernels' Stencil::build does (in T), and raises the out-of-grid status of the first such particle.
+// Positions outside the whole grid or not finite are left to the kernels, which name them.
+template <typename T, int Order>
+int64_t first_across_tiles(const T* x, int64_t n, int64_t D, T origin0, T inv_dx, int64_t res0, int64_t rows) {
+  for (int64_t p = 0; p < n; ++p) {
+    const T xi = (x[p * D] - origin0) * inv_dx;
+    if (!(xi >= T(0) && xi < T(res0))) continue;
+    int64_t in_tile = BSpline<Order>::base(xi) % rows;
+    if (in_tile < 0) in_tile += rows;
+    if (in_tile > rows - BSpline<Order>::kWidth) return p;
+  }
+  return -1;
+}
+
+template <typename T, int Order>
+void check_tiles(const char* op, const SubstepArgs& a, const at::Tensor& x) {
+  if (a.tiles == 1 || x.size(0) == 0) return;
+  const int64_t rows = a.res[0] / a.tiles, D = x.size(1);
+  const T origin0 = static_cast<T>(a.origin[0]), inv_dx = static_cast<T>(1.0 / a.dx);
+  int64_t bad = -1;
+  if (x.is_cpu()) {
+    bad = first_across_tiles<T, Order>(x.data_ptr<T>(), x.size(0), D, origin0, inv_dx, a.res[0], rows);
+  } else {  // the same rule in tensor ops, on the device (one host read)
+    const at::Tensor xi = (x.select(1, 0) - origin0) * inv_dx;
+    const at::Tensor base = Order == 2 ? at::floor(xi - 0.5) : at::floor(xi) - 1.0;
+    const at::Tensor in_grid = (xi >= 0) & (xi < static_cast<double>(a.res[0]));
+    const at::Tensor across = in_grid & (at::remainder(base, static_cast<double>(rows)) >
+                                         static_cast<double>(rows - BSpline<Order>::kWidth));
+    if (across.any().item<bool>()) bad = at::argmax(across.to(at::kByte)).item<int64_t>();
+  }
+  if (bad >= 0) raise_status(op, Status::at(StatusKind::kOutOfGrid, StatusArg::kX, bad), x);
+}
 
 inline void check_substep_inputs(const char* op, const at::Tensor& x, const at::Tensor& v, const at::Tensor& C,
                                  const at::Tensor& F, const at::Tensor& tau, const at::Tensor& m,
@@ -54,10 +99,11 @@ struct SubstepOps {
       const at::Tensor& x, const at::Tensor& v, const at::Tensor& C, const at::Tensor& F, const at::Tensor& stress,
       const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
       c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
-      double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band, bool clamp) {
+      double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band, bool clamp,
+      int64_t tiles) {
     const char* op = "mpmtorch.substep";
     thread_status() = Status{};
-    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
     const int64_t D = check_positions(op, x);
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
@@ -67,7 +113,8 @@ struct SubstepOps {
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
-      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      check_tiles<T, kO>(op, a, x);
+      const auto g = a.template grid<T, kD>(op);
       const SubstepOutputs<T, kD> out{x_new.data_ptr<T>(), v_new.data_ptr<T>(), C_new.data_ptr<T>(),
                                       F_new.data_ptr<T>()};
       Status st = allocate(op, [&] {
@@ -94,10 +141,10 @@ struct SubstepOps {
                    const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
                    c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity, double drag,
                    double mass_threshold, c10::ArrayRef<int64_t> wall_kind, c10::ArrayRef<int64_t> wall_band,
-                   bool clamp) {
+                   bool clamp, int64_t tiles) {
     const char* op = "mpmtorch.substep_backward";
     thread_status() = Status{};
-    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
     const int64_t D = check_positions(op, x);
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
@@ -117,7 +164,8 @@ struct SubstepOps {
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
-      const auto g = make_grid_spec<T, kD>(op, origin, dx, res);
+      check_tiles<T, kO>(op, a, x);
+      const auto g = a.template grid<T, kD>(op);
       const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
       const P2GGrads<T, kD> out{gx.data_ptr<T>(),   gv.data_ptr<T>(), gC.data_ptr<T>(),
                                 gtau.data_ptr<T>(), gm.data_ptr<T>(), gvol.data_ptr<T>()};
