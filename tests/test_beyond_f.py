@@ -119,6 +119,8 @@ def test_controls_compose_from_the_command_line():
     (["material_control.stride=0"], "material_control.stride"),
     (["controls=[material]", "material.nu=0.499"], "material.nu"),
     (["mass_control.max_log_ratio=-1"], "mass_control.max_log_ratio"),
+    (["mass_control.step_scale=0"], "mass_control.step_scale"),
+    (["material_control.step_scale=-1"], "material_control.step_scale"),
     (["loss.ot_position.method=greedy"], "loss.ot_position.method"),
     (["loss.ot_position.reg=0"], "loss.ot_position.reg"),
     (["loss.color.weight=1"], "scene.color"),
@@ -376,3 +378,139 @@ def test_painting_experiment_builds_coloured_particles_and_target():
     for c in (p.color, tc):
         assert float(c.min(1).values.max()) < 0.7
         assert all(float((c.argmax(1) == k).float().mean()) > 0.15 for k in range(3))
+
+
+# ------------------------------------------------------------------------------------------ per-kind Algorithm 1 step
+
+
+def _algorithm1_twin(problem, step_size: float, iterations: int, max_trials: int = 8, shrink: float = 0.5,
+                     armijo: float = 1e-4) -> list:
+    """The normalized Algorithm 1 of F-only runs as it was before per-kind steps, written out in plain torch: per
+    control step k in order, g = dL/dU_k from the state at k (rolled out from the start), d = g / |g|, halve the step
+    until L(U - a d) <= L(U) - c a <g, d>. Returns the loss after each temporal iteration."""
+    (U_by_step,) = [c.controls for c in problem.controls]
+    steps, losses = sorted(U_by_step), []
+    with torch.no_grad():
+        loss = float(problem.evaluate()[0])
+    for _ in range(iterations):
+        for k in steps:
+            U = U_by_step[k]
+            with torch.no_grad():
+                state_k = problem.evaluate(keep=[k])[2].states[k] if k else problem.initial_state
+            U.requires_grad_(True)
+            total = problem.evaluate(state_k.detach(), k)[0]
+            (g,) = torch.autograd.grad(total, [U])
+            U.requires_grad_(False)
+            base, gn = float(total.detach()), float(g.norm())
+            d = g / gn
+            slope, alpha = float((g * d).sum()), step_size
+            for _ in range(max_trials):
+                old = U.clone()
+                with torch.no_grad():
+                    U.sub_(alpha * d)
+                    new = float(problem.evaluate(state_k.detach(), k)[0])
+                if new <= base - armijo * alpha * slope:
+                    loss = new
+                    break
+                with torch.no_grad():
+                    U.copy_(old)
+                alpha *= shrink
+        losses.append(loss)
+    return losses
+
+
+def _f_problem():
+    p, s = body(), sim()
+    target = disk(N, seed=3, c=(0.45, 0.5), r=0.15)
+    loss = CompositeLoss([WeightedTerm(GridMassLoss(target, torch.full((N,), float(p.mass[0]), dtype=f64), GRID,
+                                                    p.mass), 1.0)])
+    return ControlProblem(s, p, T, FControl.every(10, T, N, "add", requires_grad=False), loss)
+
+
+def test_per_kind_steps_leave_f_only_runs_bit_identical():
+    """F alone: per-kind normalization, one joint norm and a plain-torch twin of the old Algorithm 1 agree bit for bit
+    (losses and controls)."""
+    runs = {}
+    for per_kind in (True, False):
+        problem = _f_problem()
+        res = Algorithm1(step_size=0.5, max_iterations=3, normalize_per_kind=per_kind).run(problem)
+        runs[per_kind] = ([h.loss for h in res.history], [U.clone() for U in problem.controls.parameters()])
+    twin_problem = _f_problem()
+    twin = _algorithm1_twin(twin_problem, 0.5, 3)
+    assert runs[True][0] == runs[False][0] == twin, (runs[True][0], runs[False][0], twin)
+    for a, b, c in zip(runs[True][1], runs[False][1], twin_problem.controls.parameters()):
+        assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def _two_kind_problem(kind: str, step_scale: float = 1.0):
+    """F every 10 steps with a mass control held from step 0 (density loss toward a target with a heavy half) or a
+    material control every 10 steps (grid-mass loss), under gravity."""
+    p, s = body(), sim()
+    target = disk(90, seed=3, c=(0.45, 0.5), r=0.15)
+    F = FControl.every(10, T, N, "add", requires_grad=False)
+    if kind == "mass":
+        c = MassControl.every(0, T, p.mass, requires_grad=False, max_log_ratio=2.0, step_scale=step_scale)
+        tmass = torch.where(target[:, 0] < 0.45, 3.0, 1.0).to(f64)
+        term = DensityLoss(target, tmass, GRID, c.final_mass, penalty=3.0)
+    else:
+        c = MaterialControl.every(10, T, p.E, p.nu, requires_grad=False, max_log_ratio=1.0, step_scale=step_scale)
+        term = GridMassLoss(target, torch.full((90,), float(p.mass.sum()) / 90, dtype=f64), GRID, p.mass)
+    return ControlProblem(s, p, T, Controls([F, c]), CompositeLoss([WeightedTerm(term, 1.0)])), F, c
+
+
+def _first_step_moves(kind: str, step_scale: float = 1.0, **kw):
+    """|U_0| and |s_0| (the two kinds' controls at step 0, from neutral) after one temporal iteration."""
+    problem, F, c = _two_kind_problem(kind, step_scale)
+    with torch.no_grad():
+        start = float(problem.evaluate()[0])
+    res = Algorithm1(step_size=0.5, max_iterations=1, **kw).run(problem)
+    assert res.history[0].accepted and res.loss < start
+    return float(F.controls[0].norm()), float(c.controls[0].norm()), res.history[0]
+
+
+def test_joint_f_and_mass_run_moves_both_kinds_by_the_same_normalized_step():
+    f0, m0, rec = _first_step_moves("mass")
+    # Per kind, at step 0 both kinds move by the accepted step length (one line search, one halving for both).
+    assert f0 > 0 and m0 > 0 and math.isclose(f0, m0, rel_tol=1e-9), (f0, m0)
+    assert set(rec.extra["move_by_kind"]) == {"F", "mass"} and rec.extra["move_by_kind"]["mass"] > 0
+    assert rec.extra["grad_norm_by_kind"]["mass"] > 0
+    # A kind's step_scale sets how far it moves relative to F.
+    fq, mq, _ = _first_step_moves("mass", step_scale=0.25)
+    assert math.isclose(mq, 0.25 * fq, rel_tol=1e-9), (fq, mq)
+    # One norm over both: the kinds move in the ratio of their raw gradients instead.
+    fj, mj, rec = _first_step_moves("mass", normalize_per_kind=False)
+    g = rec.extra["grad_norm_by_kind"]
+    print(f"F + mass: |U_0|, |s_0| per kind {f0:.3e}, {m0:.3e}; one norm {fj:.3e}, {mj:.3e} (|g| F {g['F']:.3e}, "
+          f"mass {g['mass']:.3e})")
+    assert not math.isclose(fj, mj, rel_tol=0.05)
+
+
+def test_per_kind_step_moves_the_material_control_that_one_norm_leaves_almost_still():
+    fj, ej, rec = _first_step_moves("material", normalize_per_kind=False)
+    g = rec.extra["grad_norm_by_kind"]
+    assert g["material"] < 0.05 * g["F"], g  # raw gradients two orders apart: F takes the whole step
+    assert ej < 0.05 * fj, (fj, ej)
+    f0, e0, _ = _first_step_moves("material")
+    assert e0 > 0 and math.isclose(f0, e0, rel_tol=1e-9), (f0, e0)
+    print(f"F + material: |U_0|, |s_0| one norm {fj:.3e}, {ej:.3e}; per kind {f0:.3e}, {e0:.3e}")
+
+
+def test_step_scale_bad_values_and_round_trip():
+    p = body()
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="step_scale must be a finite number > 0"):
+            MassControl.every(0, T, p.mass, step_scale=bad)
+        with pytest.raises(ValueError, match="step_scale must be a finite number > 0"):
+            MaterialControl.every(10, T, p.E, p.nu, step_scale=bad)
+    mc = MaterialControl.every(10, T, p.E, p.nu, step_scale=0.3)
+    assert MaterialControl.from_state_dict(mc.state_dict()).step_scale == 0.3
+    assert MassControl.from_state_dict(MassControl.every(0, T, p.mass, step_scale=2.0).state_dict()).step_scale == 2.0
+    from mpmtorch.control.checkpoint import validate_control_state
+    sd = mc.state_dict()
+    sd["step_scale"] = -1.0
+    with pytest.raises(ValueError, match="step_scale"):
+        validate_control_state(sd)
+    # A state_dict from before step scales loads with scale 1.
+    old = MassControl.every(0, T, p.mass).state_dict()
+    del old["step_scale"]
+    assert MassControl.from_state_dict(old).step_scale == 1.0

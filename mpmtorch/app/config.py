@@ -243,6 +243,8 @@ class MaterialControlConfig:
     # Bound on |log(E / E0)|: a stiffer body needs a smaller dt (this keeps dt from the initial E within CFL 1).
     max_log_ratio: Optional[float] = 1.0
     nu_range: List[float] = field(default_factory=lambda: [-0.95, 0.495])
+    # One normalized Algorithm 1 step moves s by step_size * step_scale (optim.normalize_per_kind); 1: as far as F.
+    step_scale: float = 1.0
 
 
 @dataclass
@@ -255,6 +257,7 @@ class MassControlConfig:
     stride: int = 0  # 0: one control at step 0, held for the whole horizon
     conserve: bool = True
     max_log_ratio: Optional[float] = 3.0
+    step_scale: float = 1.0  # as material_control.step_scale
 
 
 # ------------------------------------------------------------------------------------------------------------ losses
@@ -360,6 +363,9 @@ class Algorithm1Config(SolverConfig):
     algorithm: str = "algorithm1"
     step_size: float = 0.5
     normalized: bool = True
+    # With several control kinds (controls=[F,mass]): normalize each kind's gradient on its own, so every kind moves
+    # by the step size in its own parametrization (false: one norm over all of them, the largest gradient dominates).
+    normalize_per_kind: bool = True
     shrink: float = 0.5
     max_trials: int = 8
     armijo: float = 1e-4
@@ -569,6 +575,9 @@ def validate_controls(cfg) -> None:
         _check(mc.nu_range[0] < cfg.material.nu < mc.nu_range[1], "material.nu",
                f"must lie inside material_control.nu_range {list(mc.nu_range)}, got {cfg.material.nu}")
     ms = cfg.mass_control
+    for key, node in (("material_control", mc), ("mass_control", ms)):
+        _check(node.step_scale > 0 and math.isfinite(node.step_scale), f"{key}.step_scale",
+               f"must be a finite number > 0 (1: the same normalized step as F), got {node.step_scale}")
     _check(ms.stride >= 0, "mass_control.stride", f"must be >= 0, got {ms.stride}")
     _check(ms.max_log_ratio is None or ms.max_log_ratio > 0, "mass_control.max_log_ratio", "must be > 0 or null")
 

@@ -219,6 +219,9 @@ def _check_control_state(sd: Any, field: str) -> None:
               sd.get("mode"))
         _check_steps(sd.get("controls"), f"{field}.controls", (2, 2))
         return
+    if "step_scale" in sd:  # a body control's step in Algorithm 1 (absent in files from before it had one)
+        v = sd["step_scale"]
+        _want(_is_number(v) and math.isfinite(v) and v > 0, f"{field}.step_scale", "must be a finite number > 0", v)
     if kind == "material":
         for key in ("E0", "nu0"):
             v = sd.get(key)

@@ -63,10 +63,18 @@ class Control:
                                 'kind'; ``from_state_dict(sd)`` (classmethod) rebuilds the control from it
       load_state_dict(sd)       copy the values of a state_dict into this control's tensors in place (the same
                                 steps and shapes, else ValueError)
+      step_scale                how far one normalized Algorithm 1 step moves this kind's parameters, relative to
+                                F's (see :meth:`step_groups_at`); 1 unless a kind or instance says otherwise
     """
 
     kind: str = ""
     kinds: dict = {}
+    # Algorithm 1 normalizes each control's gradient on its own (``Algorithm1(normalize_per_kind=True)``): a step of
+    # length a moves every kind's parameters by a * step_scale in that kind's own parametrization (the Frobenius norm
+    # over all particles), whatever the scale of its raw gradient. Every built-in parametrization is dimensionless and
+    # of order 1 per particle at the neutral point (F - I, log E / E0, logit nu, log m / m0), so 1 is each one's
+    # natural scale: about a / sqrt(N) per particle in every kind.
+    step_scale: float = 1.0
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -87,6 +95,12 @@ class Control:
     def parameters(self) -> list[torch.Tensor]:
         """Every tensor to optimize, in step order."""
         return [p for t in self.steps for p in self.parameters_at(t)]
+
+    def step_groups_at(self, step: int) -> list[tuple[str, float, list[torch.Tensor]]]:
+        """The tensors of ``parameters_at(step)`` in groups a solver normalizes on their own: [(name, step_scale,
+        tensors)], one group per control (empty where it does not act). Their concatenation is parameters_at(step)."""
+        ps = self.parameters_at(step)
+        return [(self.name, float(self.step_scale), ps)] if ps else []
 
     def act(self, step: int, state, body):
         raise NotImplementedError
@@ -270,6 +284,20 @@ class Controls(Control):
 
     def parameters(self) -> list[torch.Tensor]:
         return [p for t in self._steps for p in self.parameters_at(t)]
+
+    def step_groups_at(self, step: int) -> list[tuple[str, float, list[torch.Tensor]]]:
+        """One group per control that acts at ``step`` (a duck-typed control without step_groups_at is one group
+        of scale 1)."""
+        groups = []
+        for c in self.items:
+            own = getattr(c, "step_groups_at", None)
+            if callable(own):
+                groups += own(step)
+            else:
+                ps = c.parameters_at(step)
+                if ps:
+                    groups.append((c.name, 1.0, ps))
+        return groups
 
     def act(self, step: int, state, body):
         for c in self.items:

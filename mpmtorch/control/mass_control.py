@@ -20,56 +20,34 @@ from typing import Mapping, Optional
 
 import torch
 
-from .controls import Control, _copy_values, latest_step
+from .body_control import BodyControl
 
 
-class MassControl(Control):
+class MassControl(BodyControl):
     """Per-particle mass controls ``{step: s [N]}`` about base masses m0 [N]."""
 
     kind = "mass"
+    base_words = {"mass0": "masses"}
 
     def __init__(self, mass0: torch.Tensor, controls: Mapping[int, torch.Tensor], conserve: bool = True,
-                 max_log_ratio: Optional[float] = None, name: str = "mass"):
+                 max_log_ratio: Optional[float] = None, name: str = "mass", step_scale: float = 1.0):
         if not isinstance(mass0, torch.Tensor) or mass0.dim() != 1:
             raise ValueError("MassControl: mass0 must be an [N] tensor")
         if not bool(torch.isfinite(mass0).all()) or not bool((mass0 > 0).all()):
             raise ValueError("MassControl: mass0 must be positive and finite (a particle cannot weigh <= 0)")
         if max_log_ratio is not None and not max_log_ratio > 0:
             raise ValueError(f"MassControl: max_log_ratio must be > 0, got {max_log_ratio}")
-        self.mass0, self.conserve, self.max_log_ratio, self._name = mass0, bool(conserve), max_log_ratio, str(name)
-        self.controls = {int(k): s for k, s in controls.items()}
-        for step, s in self.controls.items():
-            if step < 0:
-                raise ValueError(f"MassControl: control steps must be >= 0, got {step}")
-            if not isinstance(s, torch.Tensor) or tuple(s.shape) != (mass0.shape[0],):
-                raise ValueError(f"MassControl: the control at step {step} must be a [{mass0.shape[0]}] tensor")
-        if not self.controls:
-            raise ValueError("MassControl: needs at least one control step")
-        self._steps = sorted(self.controls)
-        self._key = ("mass", id(self))
+        self.mass0, self.conserve, self.max_log_ratio = mass0, bool(conserve), max_log_ratio
+        super().__init__(mass0.shape[0], (), controls, name, step_scale)
 
     @classmethod
     def every(cls, stride: int, steps: int, mass0: torch.Tensor, requires_grad: bool = True,
               **kwargs) -> "MassControl":
         """Neutral controls at steps 0, stride, 2 stride, ... < steps; ``stride=0``: one control at step 0, held for
         the whole horizon (a body whose mass is redistributed once)."""
-        if stride < 0:
-            raise ValueError(f"MassControl.every: stride must be >= 0, got {stride}")
-        times = range(0, steps, stride) if stride else [0]
+        times = cls.neutral_steps("MassControl", stride, steps, hold_once=True)
         ctrl = {t: mass0.new_zeros(mass0.shape[0]).requires_grad_(requires_grad) for t in times}
         return cls(mass0, ctrl, **kwargs)
-
-    @property
-    def name(self) -> str:
-        return self._name
-
-    @property
-    def steps(self) -> list[int]:
-        return list(self._steps)
-
-    def parameters_at(self, step: int) -> list[torch.Tensor]:
-        s = self.controls.get(step)
-        return [] if s is None else [s]
 
     def values(self, step: int) -> torch.Tensor:
         """Masses [N] set by the control at control step ``step``."""
@@ -89,37 +67,17 @@ class MassControl(Control):
         the final state weighs them by."""
         return self.values(self._steps[-1])
 
-    def act(self, step: int, state, body):
-        k = latest_step(self._steps, step)
-        if k is None or body.applied.get(self._key) == k:
-            return state, body
-        return state, body.with_mass(self.values(k), {self._key: k})
+    def body_at(self, step: int, body):
+        return body.with_mass(self.values(step), {self._key: step})
 
-    def neutral(self, step: int) -> list[torch.Tensor]:
-        return [torch.zeros_like(self.controls[step])]
+    def _bases(self) -> dict:
+        return {"mass0": self.mass0}
 
-    def state_dict(self) -> dict:
-        return {"kind": self.kind, "name": self._name, "conserve": self.conserve,
-                "max_log_ratio": self.max_log_ratio, "mass0": self.mass0.detach().cpu(),
-                "controls": {int(k): s.detach().cpu() for k, s in self.controls.items()}}
-
-    def load_state_dict(self, sd: Mapping) -> None:
-        what = "MassControl.load_state_dict"
-        if sd.get("kind") != self.kind:
-            raise ValueError(f"{what}: a {sd.get('kind')!r} control cannot load into a mass control")
-        saved = sd.get("mass0")
-        if not isinstance(saved, torch.Tensor) or saved.shape != self.mass0.shape or not torch.equal(
-                saved.to(self.mass0.dtype), self.mass0.detach().cpu()):
-            raise ValueError(f"{what}: the saved control is about other base masses; it belongs to another scene")
-        if bool(sd.get("conserve", self.conserve)) != self.conserve or sd.get("max_log_ratio") != self.max_log_ratio:
-            raise ValueError(f"{what}: saved parametrization (conserve {sd.get('conserve')}, max_log_ratio "
-                             f"{sd.get('max_log_ratio')}) differs from this control's")
-        _copy_values(what, self.controls, sd["controls"])
+    def _settings(self) -> dict:
+        return {"conserve": self.conserve, "max_log_ratio": self.max_log_ratio}
 
     @classmethod
     def from_state_dict(cls, sd: Mapping) -> "MassControl":
         return cls(sd["mass0"], {int(k): s for k, s in sd["controls"].items()}, conserve=bool(sd["conserve"]),
-                   max_log_ratio=sd.get("max_log_ratio"), name=sd.get("name", "mass"))
-
-    def describe(self) -> str:
-        return self._name
+                   max_log_ratio=sd.get("max_log_ratio"), name=sd.get("name", "mass"),
+                   step_scale=float(sd.get("step_scale", 1.0)))

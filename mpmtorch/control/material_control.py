@@ -18,17 +18,18 @@ from typing import Mapping, Optional, Sequence
 
 import torch
 
-from .controls import Control, _copy_values, latest_step
+from .body_control import BodyControl
 
 
-class MaterialControl(Control):
+class MaterialControl(BodyControl):
     """Per-particle E and nu controls ``{step: s [N, 2]}`` about base values E0 [N] (Pa) and nu0 [N]."""
 
     kind = "material"
+    base_words = {"E0": "values E0", "nu0": "values nu0"}
 
     def __init__(self, E0: torch.Tensor, nu0: torch.Tensor, controls: Mapping[int, torch.Tensor],
                  nu_range: Sequence[float] = (-0.95, 0.495), max_log_ratio: Optional[float] = None,
-                 name: str = "material"):
+                 name: str = "material", step_scale: float = 1.0):
         lo, hi = (float(v) for v in nu_range)
         if not (-1.0 < lo < hi < 0.5):
             raise ValueError(f"MaterialControl: nu_range must satisfy -1 < lo < hi < 0.5, got {tuple(nu_range)}")
@@ -42,38 +43,18 @@ class MaterialControl(Control):
         if not bool(((nu0 > lo) & (nu0 < hi)).all()):
             raise ValueError(f"MaterialControl: every nu0 must lie inside nu_range ({lo}, {hi})")
         self.E0, self.nu0 = E0, nu0
-        self.nu_range, self.max_log_ratio, self._name = (lo, hi), max_log_ratio, str(name)
+        self.nu_range, self.max_log_ratio = (lo, hi), max_log_ratio
         q = ((nu0.detach() - lo) / (hi - lo))
         self._z0 = torch.log(q) - torch.log1p(-q)  # [N] logit: the neutral point of the nu parameter
-        self.controls = {int(k): s for k, s in controls.items()}
-        for step, s in self.controls.items():
-            if step < 0:
-                raise ValueError(f"MaterialControl: control steps must be >= 0, got {step}")
-            if not isinstance(s, torch.Tensor) or tuple(s.shape) != (E0.shape[0], 2):
-                raise ValueError(f"MaterialControl: the control at step {step} must be a [{E0.shape[0]}, 2] tensor")
-        self._steps = sorted(self.controls)
-        self._key = ("material", id(self))
+        super().__init__(E0.shape[0], (2,), controls, name, step_scale)
 
     @classmethod
     def every(cls, stride: int, steps: int, E0: torch.Tensor, nu0: torch.Tensor, requires_grad: bool = True,
               **kwargs) -> "MaterialControl":
         """Neutral controls at steps 0, stride, 2 stride, ... < steps; E0, nu0 [N] (e.g. particles.E, particles.nu)."""
-        if stride < 1:
-            raise ValueError(f"MaterialControl.every: stride must be >= 1, got {stride}")
-        ctrl = {t: E0.new_zeros(E0.shape[0], 2).requires_grad_(requires_grad) for t in range(0, steps, stride)}
+        times = cls.neutral_steps("MaterialControl", stride, steps)
+        ctrl = {t: E0.new_zeros(E0.shape[0], 2).requires_grad_(requires_grad) for t in times}
         return cls(E0, nu0, ctrl, **kwargs)
-
-    @property
-    def name(self) -> str:
-        return self._name
-
-    @property
-    def steps(self) -> list[int]:
-        return list(self._steps)
-
-    def parameters_at(self, step: int) -> list[torch.Tensor]:
-        s = self.controls.get(step)
-        return [] if s is None else [s]
 
     def values(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(E [N], nu [N]) set by the control at control step ``step``."""
@@ -87,45 +68,18 @@ class MaterialControl(Control):
         nu = lo + (hi - lo) * torch.sigmoid(self._z0.to(s.dtype) + s[:, 1])
         return E, nu
 
-    def act(self, step: int, state, body):
-        # The values of the latest control step hold until the next one; a body records which it carries, so a
-        # rollout that starts between control steps (Algorithm 1 from a cached state) gets them at its first step.
-        k = latest_step(self._steps, step)
-        if k is None or body.applied.get(self._key) == k:
-            return state, body
-        E, nu = self.values(k)
-        return state, body.with_elasticity(E, nu, {self._key: k})
+    def body_at(self, step: int, body):
+        E, nu = self.values(step)
+        return body.with_elasticity(E, nu, {self._key: step})
 
-    def neutral(self, step: int) -> list[torch.Tensor]:
-        s = self.controls[step]
-        return [torch.zeros_like(s)]
+    def _bases(self) -> dict:
+        return {"E0": self.E0, "nu0": self.nu0}
 
-    def state_dict(self) -> dict:
-        return {"kind": self.kind, "name": self._name, "nu_range": list(self.nu_range),
-                "max_log_ratio": self.max_log_ratio, "E0": self.E0.detach().cpu(), "nu0": self.nu0.detach().cpu(),
-                "controls": {int(k): s.detach().cpu() for k, s in self.controls.items()}}
-
-    def load_state_dict(self, sd: Mapping) -> None:
-        what = "MaterialControl.load_state_dict"
-        if sd.get("kind") != self.kind:
-            raise ValueError(f"{what}: a {sd.get('kind')!r} control cannot load into a material control")
-        for key, mine in (("E0", self.E0), ("nu0", self.nu0)):
-            saved = sd.get(key)
-            if not isinstance(saved, torch.Tensor) or saved.shape != mine.shape or not torch.equal(
-                    saved.to(mine.dtype), mine.detach().cpu()):
-                raise ValueError(f"{what}: the saved control is about other base values {key}; it belongs to "
-                                 f"another scene")
-        if list(sd.get("nu_range", self.nu_range)) != list(self.nu_range) or \
-                sd.get("max_log_ratio") != self.max_log_ratio:
-            raise ValueError(f"{what}: saved parametrization (nu_range {sd.get('nu_range')}, max_log_ratio "
-                             f"{sd.get('max_log_ratio')}) differs from this control's")
-        _copy_values(what, self.controls, sd["controls"])
+    def _settings(self) -> dict:
+        return {"nu_range": list(self.nu_range), "max_log_ratio": self.max_log_ratio}
 
     @classmethod
     def from_state_dict(cls, sd: Mapping) -> "MaterialControl":
         return cls(sd["E0"], sd["nu0"], {int(k): s for k, s in sd["controls"].items()},
                    nu_range=tuple(sd["nu_range"]), max_log_ratio=sd.get("max_log_ratio"),
-                   name=sd.get("name", "material"))
-
-    def describe(self) -> str:
-        return self._name
+                   name=sd.get("name", "material"), step_scale=float(sd.get("step_scale", 1.0)))

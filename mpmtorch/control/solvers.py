@@ -9,8 +9,12 @@ final state. Solvers see the controls only through the protocol (``steps``, ``pa
 Algorithm 1 (temporal iterations): for each control step k in temporal order, simulate from the cached state at k,
 take the gradient of the loss w.r.t. the tensors of step k alone (every kind's) and do gradient descent with a
 backtracking line search (halve the step until the Armijo condition L(U - a d) <= L(U) - c a <g, d> holds, at most
-``max_trials`` halvings); with ``normalized=True`` the direction is d = g / |g| (|g| over all of step k's tensors) as
-in the authors' code. The states at all later control steps are taken from the accepted trial rollout, so optimizing
+``max_trials`` halvings); with ``normalized=True`` the direction is d = g / |g| as in the authors' code. With
+several control kinds at a step (F and mass, F and material) each control's gradient is normalized on its own,
+d_c = step_scale_c g_c / |g_c| (``normalize_per_kind=True``, the default; ``Control.step_groups_at``), so one step
+of length a moves every kind by a * step_scale in its own parametrization: raw gradients of different kinds differ
+by orders of magnitude, and one norm over all of them (``normalize_per_kind=False``) lets the largest take the whole
+step while the others barely move. With F alone both are the same computation, bit for bit. The states at all later control steps are taken from the accepted trial rollout, so optimizing
 step k only simulates from k on.
 
 Stop rules of Algorithm 1, recorded as ``stop_reason`` (see ``STOP_REASONS``):
@@ -125,7 +129,8 @@ class Algorithm1:
 
     def __init__(self, step_size: float = 0.1, normalized: bool = True, shrink: float = 0.5, max_trials: int = 8,
                  armijo: float = 1e-4, max_iterations: int = 10, on_nonfinite: str = "skip",
-                 early_stop_rel_tol: Optional[float] = None, tol: Optional[float] = None):
+                 early_stop_rel_tol: Optional[float] = None, tol: Optional[float] = None,
+                 normalize_per_kind: bool = True):
         if tol is not None:  # the name this early stop had when it was (wrongly) called convergence
             if early_stop_rel_tol is not None and early_stop_rel_tol != tol:
                 raise ValueError(f"Algorithm1: tol is the old name of early_stop_rel_tol; give one, got "
@@ -139,6 +144,7 @@ class Algorithm1:
         if early_stop_rel_tol is not None and not early_stop_rel_tol >= 0:
             raise ValueError(f"Algorithm1: early_stop_rel_tol must be None (off) or >= 0, got {early_stop_rel_tol!r}")
         self.step_size, self.normalized, self.shrink = step_size, normalized, shrink
+        self.normalize_per_kind = bool(normalize_per_kind)
         self.max_trials, self.armijo, self.early_stop_rel_tol = max_trials, armijo, early_stop_rel_tol
         self.max_iterations, self.on_nonfinite = max_iterations, on_nonfinite
         self.iteration = 0
@@ -166,6 +172,26 @@ class Algorithm1:
             return None, None, None
         return total, terms, r
 
+    def _direction(self, groups: list, gs: list) -> list:
+        """The descent direction for the gradients ``gs`` of the tensors of ``groups`` ([(name, scale, tensors)],
+        concatenated in that order): g itself, g / |g| over all of them, or per group scale g_c / |g_c| (a group
+        whose gradient is exactly 0 stays where it is)."""
+        if not self.normalized:
+            return list(gs)
+        if not self.normalize_per_kind or len(groups) == 1 and groups[0][1] == 1.0:
+            gn = _norm(gs)
+            return [g / gn for g in gs]
+        ds, i = [], 0
+        for _, scale, ts in groups:
+            own = gs[i:i + len(ts)]
+            i += len(ts)
+            gn = _norm(own)
+            if gn == 0.0:
+                ds += [torch.zeros_like(g) for g in own]
+            else:
+                ds += [g / gn if scale == 1.0 else g * (scale / gn) for g in own]
+        return ds
+
     def run(self, problem: ControlProblem, callback: Optional[Callable[[IterationRecord], None]] = None) -> SolveResult:
         steps = problem.controls.steps
         stopped = False
@@ -178,8 +204,12 @@ class Algorithm1:
             t0 = time.perf_counter()
             loss_start = loss
             trials_total, rejected, grad_sq, last_alpha, accepted_any = 0, 0, 0.0, 0.0, False
+            # Per control (kind): the gradient norm and the length of the accepted moves, each summed in quadrature
+            # over the control steps of this iteration (what shows whether every kind moves).
+            grad_sq_by, move_sq_by = {}, {}
             for j, k in enumerate(steps):
-                params = problem.controls.parameters_at(k)
+                groups = problem.controls.step_groups_at(k)
+                params = [U for _, _, ts in groups for U in ts]
                 if not params:
                     continue
                 later = steps[j + 1:]
@@ -205,9 +235,13 @@ class Algorithm1:
                 base = float(total_k.detach())
                 gn = _norm(gs)
                 grad_sq += gn * gn
+                i = 0
+                for name, _, ts in groups:
+                    grad_sq_by[name] = grad_sq_by.get(name, 0.0) + _norm(gs[i:i + len(ts)]) ** 2
+                    i += len(ts)
                 if gn == 0.0:
                     continue
-                ds = [g / gn for g in gs] if self.normalized else list(gs)
+                ds = self._direction(groups, gs)
                 slope = sum(float((g * d).sum()) for g, d in zip(gs, ds))
                 alpha = self.step_size
                 for trial in range(self.max_trials):
@@ -222,6 +256,10 @@ class Algorithm1:
                         for s in later:
                             cache[s] = new_r.states[s]
                         last_alpha, accepted_any = alpha, True
+                        i = 0
+                        for name, _, ts in groups:
+                            move_sq_by[name] = move_sq_by.get(name, 0.0) + (alpha * _norm(ds[i:i + len(ts)])) ** 2
+                            i += len(ts)
                         break
                     if new_total is None:
                         rejected += 1
@@ -246,7 +284,10 @@ class Algorithm1:
                 self.stop_reason = "max_iterations"
             rec = IterationRecord(self.iteration, loss, cur_terms, math.sqrt(grad_sq), last_alpha, trials_total,
                                   accepted_any, rejected, time.perf_counter() - t0,
-                                  extra={"rel_decrease": rel, "stop_reason": self.stop_reason})
+                                  extra={"rel_decrease": rel, "stop_reason": self.stop_reason,
+                                         "grad_norm_by_kind": {n: math.sqrt(v) for n, v in grad_sq_by.items()},
+                                         "move_by_kind": {n: math.sqrt(move_sq_by.get(n, 0.0))
+                                                          for n in grad_sq_by}})
             self.history.append(rec)
             if callback is not None:
                 callback(rec)

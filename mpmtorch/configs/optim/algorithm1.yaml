@@ -7,6 +7,9 @@ algorithm: algorithm1
 max_iterations: 10
 step_size: 0.5
 normalized: true
+# Several control kinds (controls=[F,mass], [F,material]): each kind's gradient normalized on its own, so each moves
+# by step_size (times its step_scale) in its own parametrization; false: one norm over all (the largest dominates).
+normalize_per_kind: true
 shrink: 0.5
 max_trials: 8
 # Runs to convergence (report §5.3: a temporal iteration in which no control step finds a sufficient decrease) or
