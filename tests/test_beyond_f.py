@@ -514,3 +514,35 @@ def test_step_scale_bad_values_and_round_trip():
     old = MassControl.every(0, T, p.mass).state_dict()
     del old["step_scale"]
     assert MassControl.from_state_dict(old).step_scale == 1.0
+
+
+# ------------------------------------------------------------------------------------------ fig5: detached mass
+
+
+def test_detached_mass_counts_mass_cut_off_from_the_body_not_a_body_out_of_shape():
+    """The report's "ejected" mass is mass flung off the body. A body not yet in shape has much mass outside the
+    target (ejected_mass_fraction) but none detached; a droplet flung away is detached, at a low density."""
+    from mpmtorch.app.pictures import PictureContext
+    from mpmtorch.shapes import primitives as P
+
+    grid = Grid.square(32)
+    target = P.disk((0.5, 0.5), 0.5)  # diameter 0.5
+    ctx = PictureContext(grid, target, 128, rest_density=1.0)
+    square = P.sample_points(P.rectangle((0.5, 0.5), (0.5, 0.5)), grid.dx, ppc=4)  # its corners stick out
+    mass = torch.full((square.shape[0],), grid.dx ** 2 / 4, dtype=f64)
+    m = ctx.shape_metrics(square, mass, square)
+    assert m["ejected_mass_fraction"] > 0.1  # outside the disk: the corners
+    assert m["detached_mass_fraction"] == 0.0 and math.isnan(m["detached_density"])
+    assert m["ejected_density"] > 0.4  # the corners are solid body
+    # A few particles far from the body: detached, spread thin.
+    drops = torch.tensor([[0.1, 0.1], [0.9, 0.9], [0.1, 0.9]], dtype=f64)
+    x2, m2 = torch.cat([square, drops]), torch.cat([mass, mass[:3]])
+    d = ctx.shape_metrics(x2, m2, square)
+    assert math.isclose(d["detached_mass_fraction"], 3 / x2.shape[0], rel_tol=1e-12)
+    assert d["detached_density"] < 0.3 and d["ejected_mass_fraction"] > d["detached_mass_fraction"]
+    # A dense blob outside the target and apart from the body is detached too (not joined to the main piece).
+    blob = P.sample_points(P.disk((0.12, 0.12), 0.12), grid.dx, ppc=4)
+    x3 = torch.cat([square, blob])
+    m3 = torch.full((x3.shape[0],), grid.dx ** 2 / 4, dtype=f64)
+    b = ctx.shape_metrics(x3, m3, square)
+    assert math.isclose(b["detached_mass_fraction"], blob.shape[0] / x3.shape[0], rel_tol=1e-12)

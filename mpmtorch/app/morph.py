@@ -148,7 +148,8 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
         "loss_terms": stages[-1]["loss_terms"],
         "initial_loss": stages[0]["initial_loss"],
         **{k: stages[-1][k] for k in ("iou", "ejected_mass_fraction", "mass_outside_target", "chamfer",
-                                      "ejected_density", "edge_width_cells")
+                                      "ejected_density", "detached_mass_fraction", "detached_density",
+                                      "edge_width_cells")
            if k in stages[-1]},
         "n_particles": particles.n,
         "dt": stages[-1]["dt"],

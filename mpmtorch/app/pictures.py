@@ -37,6 +37,9 @@ TARGET_POINT_RADIUS = 0.25
 # Ejected-mass and edge metrics: densities as fractions of the rest density.
 EDGE_BAND = (0.1, 0.9)  # the density band counted as a blurred edge
 EDGE_REACH_CELLS = 2.0  # edge pixels counted within this many cells of the target's boundary
+# Detached (the report's "ejected") mass: outside the target and farther than this from the body's main piece (the
+# pieces of the density mask that overlap the target), one cell being what a particle's kernel reaches.
+DETACH_REACH_CELLS = 1.0
 
 
 def check_render(kinds) -> tuple:
@@ -129,10 +132,13 @@ class PictureContext:
         return np.asarray(pic.convert("RGB"))
 
     def shape_metrics(self, x: torch.Tensor, mass: torch.Tensor, target_x: torch.Tensor) -> dict:
-        """iou, ejected_mass_fraction, chamfer, and the report's Fig. 5 observations: ``ejected_density`` (the
-        mass-weighted mean density, over the rest density, at the ejected particles: low when the ejected mass is
-        spread thin) and ``edge_width_cells`` (the area near the target's boundary whose density is inside
-        ``EDGE_BAND`` of the rest density, over the boundary's length, in cells: small for a sharp outline)."""
+        """iou, ejected_mass_fraction (all the mass outside the target: a body not yet in shape counts), chamfer,
+        and the report's Fig. 5 observations: ``ejected_density`` (the mass-weighted mean density, over the rest
+        density, at the particles outside the target: low when that mass is spread thin), ``detached_mass_fraction``
+        and ``detached_density`` (the same for the mass the report calls ejected: outside the target and cut off from
+        the body's main piece, see :meth:`ejection_and_edge`) and ``edge_width_cells`` (the area near the target's
+        boundary whose density is inside ``EDGE_BAND`` of the rest density, over the boundary's length, in cells:
+        small for a sharp outline)."""
         x, mass = x.detach(), mass.detach()
         rho = render.density_field(x, mass.to(x.dtype), self.grid.origin, self.grid.dx, self.grid.res, self.order,
                                    pixels_per_cell=metrics.DEFAULT_MASK_PIXELS_PER_CELL, extent=self.extent,
@@ -149,20 +155,46 @@ class PictureContext:
         return out
 
     def ejection_and_edge(self, x, mass, f: np.ndarray, target_mask: np.ndarray) -> dict:
-        outside = ~self.target.contains(x).cpu()
-        ejected = float(mass[outside].double().sum())
-        dens = float("nan")
-        if ejected > 0:
-            # Density at each ejected particle: the pixel of the density field it falls in.
-            xmin, ymin, xmax, ymax = self.extent
-            H, W = f.shape
-            xp = x[outside].double().cpu().numpy()
-            col = np.clip(((xp[:, 0] - xmin) / (xmax - xmin) * W).astype(np.int64), 0, W - 1)
-            row = np.clip(((ymax - xp[:, 1]) / (ymax - ymin) * H).astype(np.int64), 0, H - 1)
-            w = mass[outside].double().cpu().numpy()
-            dens = float((f[row, col] * w).sum() / w.sum())
+        """Densities at the mass outside the target, detached mass and edge width (see :meth:`shape_metrics`).
+
+        Detached: a particle outside the target whose pixel is farther than ``DETACH_REACH_CELLS`` from the body's
+        main piece, the 8-connected pieces of the mask (density >= the IoU threshold) that overlap the target. Mass
+        outside the target but still joined to the body (a body not yet in shape, the blurred band along its edge)
+        is not detached; a droplet flung off, or mass spread too thin to reach the mask, is."""
+        inside = self.target.contains(x).cpu()
+        outside = ~inside
+        xmin, ymin, xmax, ymax = self.extent
+        H, W = f.shape
+        xp = x.double().cpu().numpy()
+        col = np.clip(((xp[:, 0] - xmin) / (xmax - xmin) * W).astype(np.int64), 0, W - 1)
+        row = np.clip(((ymax - xp[:, 1]) / (ymax - ymin) * H).astype(np.int64), 0, H - 1)
+        w_all = mass.double().cpu().numpy()
+        # Density at each particle: the pixel of the density field it falls in.
+        f_at = f[row, col]
+
+        def mean_density(sel: np.ndarray) -> float:
+            w = w_all[sel]
+            return float((f_at[sel] * w).sum() / w.sum()) if w.sum() > 0 else float("nan")
+
+        out_np = outside.numpy()
+        dens = mean_density(out_np)
         pix = (self.extent[2] - self.extent[0]) / f.shape[1]
         tm = np.asarray(target_mask, dtype=bool)
+        detached_frac = detached_dens = float("nan")
+        try:
+            from scipy.ndimage import binary_dilation, label
+
+            pieces, _ = label(f >= metrics.DEFAULT_MASK_THRESHOLD, structure=np.ones((3, 3), dtype=bool))
+            main = np.unique(pieces[tm & (pieces > 0)])
+            body = np.isin(pieces, main[main > 0])
+            reach = int(math.ceil(DETACH_REACH_CELLS * self.grid.dx / pix))
+            yy, xx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+            body = binary_dilation(body, structure=(yy * yy + xx * xx) <= reach * reach)
+            detached = out_np & ~body[row, col]
+            detached_frac = float(w_all[detached].sum() / w_all.sum())
+            detached_dens = mean_density(detached)
+        except ImportError:  # without scipy: not measured
+            pass
         edges = np.count_nonzero(tm[1:, :] != tm[:-1, :]) + np.count_nonzero(tm[:, 1:] != tm[:, :-1])
         perimeter = edges * pix * math.pi / 4  # pixel-edge count overestimates a smooth curve's length by 4/pi
         try:
@@ -174,7 +206,8 @@ class PictureContext:
         near = dist <= EDGE_REACH_CELLS * self.grid.dx
         band = near & (f >= EDGE_BAND[0]) & (f < EDGE_BAND[1])
         width = float(np.count_nonzero(band) * pix * pix / perimeter / self.grid.dx) if perimeter > 0 else float("nan")
-        return {"ejected_density": dens, "edge_width_cells": width}
+        return {"ejected_density": dens, "detached_mass_fraction": detached_frac, "detached_density": detached_dens,
+                "edge_width_cells": width}
 
 
 class FrameRecorder:
