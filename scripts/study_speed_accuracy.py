@@ -3,6 +3,11 @@
     python3 scripts/study_speed_accuracy.py                          # the whole sweep (~15 min on 2 shared cores)
     python3 scripts/study_speed_accuracy.py --only presets           # rerun some axes / settings, keep the rest
     python3 scripts/study_speed_accuracy.py --report-only            # rebuild the CSV, table and plot
+    python3 scripts/study_speed_accuracy.py --settings experiments/study/beyond_f.yaml   # the beyond-F knobs
+
+A settings file may name several scenes (``scenes: {name: [overrides]}``, each setting's ``scene``; default: the one
+scene ``experiment=study_base``), its outputs (``out_name``, default ``speed_accuracy``) and its title. Times are
+normalized, and the Pareto front drawn, within each scene: only runs of one problem compare.
 
 The settings are in ``experiments/study/speed_accuracy.yaml``: one-at-a-time variations around
 ``experiment=study_base`` (``experiments/study/experiment/study_base.yaml``) plus the quality presets. Each setting
@@ -149,9 +154,12 @@ def reference_scorer(ref_cfg):
     return score
 
 
-def _multirun(overrides, repeats: int, sweep_dir: str, base_cpu: dict):
+DEFAULT_SCENES = {"study_base": ["experiment=study_base"]}
+
+
+def _multirun(overrides, repeats: int, sweep_dir: str, base_cpu: dict, scene=("experiment=study_base",)):
     """One Hydra multirun of the morph app over run_name=r0..r{repeats-1}: (process measurements, metrics list)."""
-    cmd = [sys.executable, "-m", "mpmtorch.app.morph", "-m", "--config-dir", STUDY_DIR, "experiment=study_base",
+    cmd = [sys.executable, "-m", "mpmtorch.app.morph", "-m", "--config-dir", STUDY_DIR, *scene,
            *overrides, "run_name=" + ",".join(f"r{i}" for i in range(repeats)),
            f"hydra.sweep.dir={sweep_dir}", "hydra/launcher=basic", "logging.progress=false"]
     os.makedirs(sweep_dir, exist_ok=True)
@@ -166,20 +174,25 @@ def _multirun(overrides, repeats: int, sweep_dir: str, base_cpu: dict):
     return proc, metrics
 
 
-def run_setting(setting, repeats: int, runs_dir: str, base_cpu: dict, score, paired: bool = True) -> dict:
-    """Run one setting (and, paired, one base run just before it, so its time can be read as a ratio to a base
-    measured under the same machine load)."""
+def run_setting(setting, repeats: int, runs_dir: str, base_cpu: dict, score, paired: bool = True,
+                scenes=None) -> dict:
+    """Run one setting (and, paired, one base run of its scene just before it, so its time can be read as a ratio
+    to a base measured under the same machine load)."""
     name = setting["name"]
+    scenes = scenes or DEFAULT_SCENES
+    scene_name = setting.get("scene", next(iter(scenes)))
+    scene = scenes[scene_name]
     sweep_dir = os.path.join(runs_dir, name.replace("=", "_"))
-    row = {"name": name, "axis": setting["axis"], "overrides": " ".join(setting["overrides"]), "repeats": repeats,
+    row = {"name": name, "scene": scene_name, "axis": setting["axis"], "overrides": " ".join(setting["overrides"]),
+           "repeats": repeats,
            "command": " ".join(["python3", "-m", "mpmtorch.app.morph", "-m", "--config-dir", "experiments/study",
-                                "experiment=study_base", *setting["overrides"], "hydra/launcher=basic"])}
+                                *scene, *setting["overrides"], "hydra/launcher=basic"])}
     if paired and setting["overrides"]:
-        bproc, bm = _multirun([], 1, os.path.join(sweep_dir, "_paired_base"), base_cpu)
+        bproc, bm = _multirun([], 1, os.path.join(sweep_dir, "_paired_base"), base_cpu, scene)
         if bm:
             row["pair_base_wall_s"] = bm[0]["wall_time_s"]
             row["pair_base_cpu_s"] = bproc["cpu_per_run_s"]
-    proc, metrics = _multirun(setting["overrides"], repeats, sweep_dir, base_cpu)
+    proc, metrics = _multirun(setting["overrides"], repeats, sweep_dir, base_cpu, scene)
     row["rc"] = proc["rc"]
     if proc["rc"] != 0 or len(metrics) != repeats:
         row["error"] = f"exit status {proc['rc']}, {len(metrics)}/{repeats} metrics.json; see {sweep_dir}/sweep.log"
@@ -200,12 +213,15 @@ def run_setting(setting, repeats: int, runs_dir: str, base_cpu: dict, score, pai
         "initial_loss": m0["initial_loss"], "loss": m0["loss"], "iou": m0.get("iou"),
         "ejected_mass_fraction": m0.get("ejected_mass_fraction"),
         "rejected_nonfinite": m0["stages"][-1].get("rejected_nonfinite", 0),
+        "stop_reason": m0.get("stop_reason", ""),
+        # The final loss terms (unweighted), e.g. the velocity and deformation penalties of a stiff body.
+        "terms": " ".join(f"{k}={v:.3g}" for k, v in sorted(m0.get("loss_terms", {}).items())),
         # CPU runs are deterministic: every repeat must give the same loss.
         "repeats_agree": max(losses) - min(losses) <= 1e-12 * max(1.0, abs(losses[0])),
     })
     if "pair_base_wall_s" not in row:
         row["pair_base_wall_s"], row["pair_base_cpu_s"] = row["wall_time_s"], row["cpu_s"]
-    row.update(score(os.path.join(sweep_dir, "0"), start=name == "base"))
+    row.update(score(os.path.join(sweep_dir, "0"), start=not setting["overrides"]))
     return row
 
 
@@ -218,12 +234,12 @@ def pareto_front(rows, x="wall_time_s", y="ref_iou") -> set:
     return front
 
 
-CSV_COLUMNS = ["name", "axis", "overrides", "n_particles", "n_cells", "steps", "dt", "ppc", "order", "dtype",
+CSV_COLUMNS = ["name", "scene", "axis", "overrides", "n_particles", "n_cells", "steps", "dt", "ppc", "order", "dtype",
                "stride", "n_controls", "optim", "max_iterations", "tol", "iterations", "converged", "repeats",
                "wall_time_s", "wall_time_min_s", "wall_time_max_s", "pair_base_wall_s", "wall_vs_base", "norm_wall_s",
                "cpu_s", "pair_base_cpu_s", "cpu_vs_base", "norm_cpu_s",
                "peak_rss_mb", "rss_above_import_mb", "initial_loss", "loss", "iou", "ejected_mass_fraction",
-               "ref_loss", "ref_iou", "ref_ejected", "rejected_nonfinite", "repeats_agree", "pareto", "command",
+               "ref_loss", "ref_iou", "ref_ejected", "rejected_nonfinite", "stop_reason", "terms", "repeats_agree", "pareto", "command",
                "error"]
 
 
@@ -251,15 +267,9 @@ def write_report(rows, info, base_import, out_dir, settings_path, cache_end=None
     base = next((r for r in ok if r["name"] == "base"), None)
     # Times as ratios to the base run made just before each setting (same machine load), and those ratios
     # times the median base time over the whole sweep: the "normalized" times the plot and the Pareto front use.
-    base_walls = [r["pair_base_wall_s"] for r in ok if r.get("pair_base_wall_s")]
+    base_walls, med_wall = _normalize_times(ok)
     base_cpus = [r["pair_base_cpu_s"] for r in ok if r.get("pair_base_cpu_s")]
-    med_wall = statistics.median(base_walls) if base_walls else float("nan")
     med_cpu = statistics.median(base_cpus) if base_cpus else float("nan")
-    for r in ok:
-        r["wall_vs_base"] = r["wall_time_s"] / r["pair_base_wall_s"]
-        r["cpu_vs_base"] = r["cpu_s"] / r["pair_base_cpu_s"] if r["pair_base_cpu_s"] > 0 else float("nan")
-        r["norm_wall_s"] = r["wall_vs_base"] * med_wall
-        r["norm_cpu_s"] = r["cpu_vs_base"] * med_cpu
     front = pareto_front(ok, x="norm_wall_s")
     for r in ok:
         r["pareto"] = r["name"] in front
@@ -319,6 +329,114 @@ def write_report(rows, info, base_import, out_dir, settings_path, cache_end=None
     with open(os.path.join(out_dir, "speed_accuracy.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     plot(ok, front, info, os.path.join(out_dir, "pareto.png"))
+
+
+def _normalize_times(rows) -> tuple:
+    """Per row: wall and CPU time over its paired base run's (``wall_vs_base``, ``cpu_vs_base``) and those ratios
+    times the median base time (``norm_wall_s``, ``norm_cpu_s``); returns the base walls and the median."""
+    base_walls = [r["pair_base_wall_s"] for r in rows if r.get("pair_base_wall_s")]
+    base_cpus = [r["pair_base_cpu_s"] for r in rows if r.get("pair_base_cpu_s")]
+    med_wall = statistics.median(base_walls) if base_walls else float("nan")
+    med_cpu = statistics.median(base_cpus) if base_cpus else float("nan")
+    for r in rows:
+        r["wall_vs_base"] = r["wall_time_s"] / r["pair_base_wall_s"]
+        r["cpu_vs_base"] = r["cpu_s"] / r["pair_base_cpu_s"] if r["pair_base_cpu_s"] > 0 else float("nan")
+        r["norm_wall_s"] = r["wall_vs_base"] * med_wall
+        r["norm_cpu_s"] = r["cpu_vs_base"] * med_cpu
+    return base_walls, med_wall
+
+
+def write_scene_report(rows, info, spec, out_dir, settings_path, cache_end=None):
+    """The report of a settings file with several scenes: per scene a table, times normalized to that scene's base
+    and its own Pareto front of (norm. wall, ref IoU); ``<out_name>.{csv,md}`` and ``pareto_<out_name>.png``."""
+    out_name, scenes = spec["out_name"], spec["scenes"]
+    ok = [r for r in rows if "error" not in r]
+    fronts, noise = {}, []
+    for sc in scenes:
+        mine = [r for r in ok if r.get("scene") == sc]
+        if not mine:
+            continue
+        walls, med = _normalize_times(mine)
+        fronts[sc] = pareto_front(mine, x="norm_wall_s")
+        for r in mine:
+            r["pareto"] = r["name"] in fronts[sc]
+        if walls:
+            noise.append(f"{sc}: {len(walls)} base runs, wall {min(walls):.2f} / {med:.2f} / {max(walls):.2f} s")
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, f"{out_name}.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in CSV_COLUMNS})
+    build_note = ("" if cache_end is None or _extension_stamp(cache_end) == _extension_stamp(info.get("build"))
+                  else f" **The build changed during the sweep (to: {cache_end}); rerun it.**")
+    lines = [f"# {spec.get('title', out_name)}", "",
+             f"Regenerate: `python3 scripts/study_speed_accuracy.py --settings {os.path.relpath(settings_path, REPO)}`"
+             f". Raw numbers: `{out_name}.csv`; plot: `pareto_{out_name}.png`.", "",
+             f"{banner(info)}.{build_note}", "", spec.get("description", "").strip(), "",
+             "Times as in `speed_accuracy.md`: `wall` is run_morph's own clock (`metrics.json`), each setting paired "
+             "with a base run of its scene made just before it; `x base` is the ratio to that run and `norm. wall` "
+             "that ratio times the scene's median base wall time (min / median / max of the base runs: "
+             + "; ".join(noise) + "). `CPU`: the run's user + system time (`os.wait4`, import and job start-up "
+             "subtracted), one thread, far less disturbed by other jobs than the wall time. `ref IoU` / `ref ejected`: the final state scored on the common reference "
+             "(64-cell grid, 128-px masks) against the scene's target. `terms`: the final loss terms, unweighted. "
+             "`*`: on the scene's Pareto front of (norm. wall, ref IoU).", ""]
+    for sc in scenes:
+        mine = [r for r in rows if r.get("scene") == sc]
+        if not mine:
+            continue
+        lines += [f"## {sc}: `{' '.join(scenes[sc])}`", "",
+                  "| setting | axis | N | iters | stop | wall s | x base | norm. wall s | CPU s | CPU x base | loss "
+                  "| IoU | ref IoU | ref ejected | terms |",
+                  "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for r in mine:
+            if "error" in r:
+                lines.append(f"| {r['name']} | {r['axis']} | failed: {r['error']} |" + " |" * 12)
+                continue
+            lines.append("| " + " | ".join([
+                ("*" if r["pareto"] else "") + r["name"], r["axis"], _fmt(r["n_particles"]), _fmt(r["iterations"]),
+                r.get("stop_reason", ""), _fmt(r["wall_time_s"]), _fmt(r["wall_vs_base"], 2),
+                _fmt(r["norm_wall_s"]), _fmt(r["cpu_s"]), _fmt(r["cpu_vs_base"], 2), _fmt(r["loss"]),
+                _fmt(r["iou"]), _fmt(r["ref_iou"]),
+                _fmt(r["ref_ejected"]), r.get("terms", "")]) + " |")
+        lines.append("")
+    lines += ["Each setting's command:", ""] + [f"- {r['name']}: `{r['command']}`" for r in rows]
+    with open(os.path.join(out_dir, f"{out_name}.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    plot_scenes(ok, fronts, info, spec, os.path.join(out_dir, f"pareto_{out_name}.png"))
+
+
+def plot_scenes(rows, fronts, info, spec, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = [sc for sc in spec["scenes"] if sc in fronts]
+    fig, axes = plt.subplots(1, len(scenes), figsize=(6.2 * len(scenes), 5.5), squeeze=False)
+    markers = "osD^v<>pPhX*"
+    for ax, sc in zip(axes[0], scenes):
+        mine = [r for r in rows if r.get("scene") == sc]
+        for k, axis in enumerate(dict.fromkeys(r["axis"] for r in mine)):
+            pts = [r for r in mine if r["axis"] == axis]
+            ax.scatter([r["norm_wall_s"] for r in pts], [1.0 - r["ref_iou"] for r in pts], s=55, label=axis,
+                       marker=markers[k % len(markers)])
+            for r in pts:
+                ax.annotate(r["name"], (r["norm_wall_s"], 1.0 - r["ref_iou"]), fontsize=7, xytext=(3, 3),
+                            textcoords="offset points")
+        fr = sorted((r for r in mine if r["name"] in fronts[sc]), key=lambda r: r["norm_wall_s"])
+        ax.step([r["norm_wall_s"] for r in fr], [1.0 - r["ref_iou"] for r in fr], "k--", lw=1, where="post",
+                label="Pareto front")
+        ax.set_xscale("log")
+        ax.set_xlabel("wall time per run, s (paired, normalized to the scene's median base)")
+        ax.set_ylabel("1 - IoU on the common 64-cell reference (lower is better)")
+        ax.set_title(sc)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{spec.get('title', '')} ({info['cores']}-core CPU, torch {info['torch']}, 1 thread)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def plot(rows, front, info, path):
@@ -394,7 +512,7 @@ def main(argv=None) -> int:
     for s in todo:
         reps = args.repeats or int(s.get("repeats", spec.get("default_repeats", 3)))
         t0 = time.perf_counter()
-        row = run_setting(s, reps, runs_dir, base_import, score)
+        row = run_setting(s, reps, runs_dir, base_import, score, scenes=spec.get("scenes"))
         cache[s["name"]] = row
         with open(cache_path, "w") as f:
             json.dump(cache, f, indent=1)
@@ -417,8 +535,13 @@ def main(argv=None) -> int:
     if base_import is None:
         print("no results yet; run without --report-only first", file=sys.stderr)
         return 1
-    write_report(rows, info, base_import, args.out, args.settings, cache.get("_build_end"))
-    print(f"wrote {os.path.relpath(args.out, REPO)}/speed_accuracy.csv, speed_accuracy.md, pareto.png")
+    if spec.get("scenes"):
+        write_scene_report(rows, info, spec, args.out, args.settings, cache.get("_build_end"))
+        print(f"wrote {os.path.relpath(args.out, REPO)}/{spec['out_name']}.csv, {spec['out_name']}.md, "
+              f"pareto_{spec['out_name']}.png")
+    else:
+        write_report(rows, info, base_import, args.out, args.settings, cache.get("_build_end"))
+        print(f"wrote {os.path.relpath(args.out, REPO)}/speed_accuracy.csv, speed_accuracy.md, pareto.png")
     return 0 if all("error" not in r for r in rows) else 1
 
 
