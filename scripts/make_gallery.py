@@ -71,8 +71,8 @@ EXPERIMENTS = [
     Experiment("fig4_genus2_to_0", "morph", "genus 2 -> genus 0 (the holes close)"),
     Experiment("fig5_star_unconverged", "morph", "genus 4 -> star, stopped after 3 iterations"),
     Experiment("fig5_star_converged", "morph", "genus 4 -> star, run to convergence (report §5.3: an iteration with "
-               "no sufficient decrease): a sharper star and thinner ejected mass (the report also sees more of it; "
-               "here less lies outside the star than in the unshaped 3-iteration result)"),
+               "no sufficient decrease): a sharper star, and what lies outside it is thinner; at 32 cells neither "
+               "run detaches any mass (README: fig5's ejected mass)"),
     Experiment("fig6_heart_chain", "morph", "three chained optimizations toward the same split heart, each to "
                "convergence: too short, breaks apart, sustains", strip=True),
     Experiment("fig7_star_no_penalty", "morph", "genus-4 body (1.65x the star's mass) -> star, penalty grid off: the "
@@ -326,8 +326,9 @@ def table_lines(entries: dict, prefix: str = "") -> list[str]:
         "point green. **IoU**: the result's mask (rendered density >= 0.5 of the *rest* density) against the "
         "target, so a body that ends expanded (fig3_expand, fig2) or packed denser than at rest (fig7_star_penalty) "
         "scores lower than its outline deserves; **ejected**: the fraction of the mass whose particles lie outside "
-        "the target shape, and **ej. density** the mass-weighted mean density at those particles (over the rest "
-        "density: low when the ejected mass is spread thin); **edge**: the width, in cells, of the band near the "
+        "the target shape (a body not yet in shape counts: see fig5's ejected mass below; metrics.json's "
+        "`detached_mass_fraction` counts only mass cut off from the body), and **ej. density** the mass-weighted "
+        "mean density at those particles (over the rest density: low when that mass is spread thin); **edge**: the width, in cells, of the band near the "
         "target's boundary where the density is between 0.1 and 0.9 of the rest density (area over boundary "
         "length: smaller is a sharper outline); **outside**: the fraction of the grid mass on nodes where the "
         "target is empty (grid-mass runs). **stop**: iterations and the rule that ended the run: `converged` (the "

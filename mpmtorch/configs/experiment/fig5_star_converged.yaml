@@ -4,8 +4,10 @@
 # temporal iteration finds no sufficient decrease at any control step (stop_reason: converged). The line search
 # tries 4 step sizes (0.5 down to 0.0625 of a normalized step): with the default 8 halvings, a 32-cell run still
 # found a decrease somewhere after 174 iterations (loss 8.2e-4, falling 0.1% per iteration), too long for here.
-# Compare fig5_star_unconverged (3 iterations): measured, a sharper star (IoU 0.954 vs 0.749) and lower-density
-# ejected mass (0.42 vs 0.71 of the rest density), but less of it outside the star (3.5% vs 14.6%), unlike the report.
+# Compare fig5_star_unconverged (3 iterations): measured, a sharper star (IoU 0.954 vs 0.749) and less, thinner mass
+# outside the star (3.5% at 0.42 of the rest density vs 14.6% at 0.71) -- but that "outside" is mostly the 3-iteration
+# body not yet in shape. Neither run detaches mass (detached_mass_fraction 0); at sim=medium a 90-iteration run
+# ejects a thin spray (0.57% at 0.07 of the rest density), the 3-iteration one none: README "Fig. 5's ejected mass".
 # full quality: sim=medium optim.max_trials=8 optim.max_iterations=2000
 defaults:
   - override /scene: holes4
