@@ -14,8 +14,9 @@ several control kinds at a step (F and mass, F and material) each control's grad
 d_c = step_scale_c g_c / |g_c| (``normalize_per_kind=True``, the default; ``Control.step_groups_at``), so one step
 of length a moves every kind by a * step_scale in its own parametrization: raw gradients of different kinds differ
 by orders of magnitude, and one norm over all of them (``normalize_per_kind=False``) lets the largest take the whole
-step while the others barely move. With F alone both are the same computation, bit for bit. The states at all later control steps are taken from the accepted trial rollout, so optimizing
-step k only simulates from k on.
+step while the others barely move. With F alone both are the same computation, bit for bit. The states at all
+later control steps are taken from the accepted trial rollout, so optimizing step k only simulates from k on.
+(The joint optimizers need no per-kind scaling: Adam's step is already scaled per coordinate.)
 
 Stop rules of Algorithm 1, recorded as ``stop_reason`` (see ``STOP_REASONS``):
 
