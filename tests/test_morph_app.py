@@ -45,6 +45,15 @@ def picture(tmp_path):
 
 
 @pytest.fixture
+def cloud_file(tmp_path):
+    """A 3D point cloud (xyz text): the lattice points of a ball, for shape=cloud."""
+    g = np.stack(np.meshgrid(*[np.linspace(-1, 1, 15)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    path = tmp_path / "ball.xyz"
+    np.savetxt(path, g[(g ** 2).sum(1) <= 1.0])
+    return str(path)
+
+
+@pytest.fixture
 def particle_file(tmp_path):
     """An npz particle set, for shape=file."""
     from mpmtorch.shapes import primitives as shp
@@ -93,8 +102,26 @@ def _instantiate(cfg):
 GROUPS = ["scene", "target", "material", "sim", "control", "loss", "optim", "logging", "experiment"]
 
 
-def _group_overrides(group, option, picture, particle_file):
+SOLID_OPTIONS = set(registry.SOLIDS)
+SIM_3D = {o for o in _options("sim") if OmegaConf.load(os.path.join(CONFIG_DIR, "sim", f"{o}.yaml")).get("dim") == 3}
+
+
+def _shape_of(group, option):
+    """The shape option a scene / target file picks (its `/shape@...` default)."""
+    defaults = OmegaConf.to_container(OmegaConf.load(os.path.join(CONFIG_DIR, group, f"{option}.yaml"))).get(
+        "defaults", [])
+    return next((v for d in defaults if isinstance(d, dict) for k, v in d.items() if k.startswith("/shape@")), None)
+
+
+def _group_overrides(group, option, picture, particle_file, cloud_file=None):
     overrides = [f"{group}={option}"]
+    # A 3D option needs a 3D simulation, body and target around it (a 2D default would be refused: test_app3d.py).
+    if (group in ("scene", "target") and _shape_of(group, option) in SOLID_OPTIONS) or \
+            (group == "sim" and option in SIM_3D):
+        overrides += [o for o in ("sim=small3d", "scene=sphere", "target=torus")
+                      if o.split("=")[0] != group and not (group == "sim" and o.startswith("sim="))]
+    if option == "cloud" and group in ("scene", "target"):
+        overrides.append(f"{'scene.body' if group == 'scene' else 'target.region'}.path={cloud_file}")
     if group == "scene" and option == "image":
         overrides.append(f"scene.body.path={picture}")
     if group == "target" and option == "image":
@@ -107,18 +134,29 @@ def _group_overrides(group, option, picture, particle_file):
 
 
 @pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
-def test_every_option_composes_and_instantiates(group, option, picture, particle_file):
-    cfg = _compose(_group_overrides(group, option, picture, particle_file))
+def test_every_option_composes_and_instantiates(group, option, picture, particle_file, cloud_file):
+    cfg = _compose(_group_overrides(group, option, picture, particle_file, cloud_file))
     validate(cfg)
     _instantiate(cfg)
 
 
 @pytest.mark.parametrize("package", ["scene.body", "target.region"])
 @pytest.mark.parametrize("option", _options("shape"))
-def test_every_shape_composes_and_instantiates_as_body_and_target(option, package, picture, particle_file):
+def test_every_shape_composes_and_instantiates_as_body_and_target(option, package, picture, particle_file,
+                                                                 cloud_file):
     if package == "target.region" and option == "file":
         with pytest.raises((ConfigCompositionException, ConfigError)):  # a particle set is no target region
             validate(_compose(["target=disk", f"shape@{package}=file", f"{package}.path={particle_file}"]))
+        return
+    if option in SOLID_OPTIONS:
+        # From the 3D options that set no knobs beyond their shape's (scene=box, target=box).
+        overrides = ["sim=small3d", "scene=box", "target=box", f"shape@{package}={option}"]
+        if option == "cloud":
+            overrides.append(f"{package}.path={cloud_file}")
+        cfg = _compose(overrides)
+        validate(cfg)
+        assert OmegaConf.select(cfg, package).shape == option
+        _instantiate(cfg)
         return
     # From options that set only the keys every shape has (center, size): another shape's knobs would not fit.
     overrides = ["scene=file" if option == "file" else "scene=disk", "target=disk", f"shape@{package}={option}"]
@@ -141,7 +179,7 @@ def test_every_kind_of_the_library_has_a_schema_and_an_option():
     assert set(MATERIAL_SCHEMAS) == set(registry.materials()) == set(_options("material"))
     for name, cls in registry.materials().items():
         assert get_object(targets("material")[name]) is cls
-    shapes = {**registry.SHAPES, **registry.PARTICLE_SETS}
+    shapes = {**registry.SHAPES, **registry.SOLIDS, **registry.PARTICLE_SETS}
     assert set(BODY_SCHEMAS) == set(shapes) == set(_options("shape"))
     for name, factory in shapes.items():
         assert get_object(targets("shape")[name]) is factory

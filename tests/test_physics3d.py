@@ -237,9 +237,10 @@ def test_bad_input_in_3d_is_named():
         Simulator(grid, gravity=(0, 0, 0)).rollout(p2, 1)
     with pytest.raises(ValueError, match="gravity must have 3 entries"):
         Simulator(grid, gravity=(0, -9.8))
-    p3 = Particles.uniform(ball(5, (0.5, 0.5, 0.5), 0.1), 1.0, 1e-3, 1e3, 0.3)
-    with pytest.raises(ValueError, match="2D only"):
-        Simulator(grid, [Snow()], gravity=(0, 0, 0)).rollout(p3, 1)
+    with pytest.raises(ValueError, match="F must be \\[n, 3, 3\\]"):
+        from mpmtorch.physics.plasticity3d import clamp_singular_values_3d
+
+        clamp_singular_values_3d(torch.eye(2, dtype=F64).expand(4, 2, 2), 0.9, 1.1)
 
 
 def test_sphere_to_torus_morph_tiny():

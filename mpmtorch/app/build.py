@@ -15,6 +15,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from ..shapes import primitives as shp
+from ..shapes import solids as sol
 from ..control.controls import ControlSchedule, Controls
 from ..physics.grid import Grid, Walls
 from ..control.losses import CompositeLoss, WeightedTerm
@@ -46,7 +47,9 @@ def make_device(name: str, backend: str = "compiled") -> torch.device:
 
 
 def make_grid(sim_cfg) -> Grid:
-    return Grid.square(int(sim_cfg.n_cells))
+    """The unit square (sim.dim=2) or the unit cube (sim.dim=3) with ``sim.n_cells`` cells per axis."""
+    n = int(sim_cfg.n_cells)
+    return Grid.cube(n) if int(sim_cfg.get("dim", 2)) == 3 else Grid.square(n)
 
 
 def _build(node, app_keys=(), **kwargs):
@@ -54,19 +57,60 @@ def _build(node, app_keys=(), **kwargs):
     plain = OmegaConf.to_container(node, resolve=True) if not isinstance(node, dict) else dict(node)
     for k in app_keys:
         plain.pop(k, None)
-    if "path" in plain and plain["path"] is not None:
-        plain["path"] = os.path.expanduser(plain["path"])
+    for key in ("path", "source"):  # file arguments (a particle, image or point-cloud file; a mesh's source)
+        if isinstance(plain.get(key), str):
+            plain[key] = os.path.expanduser(plain[key])
     # _convert_=all: the library gets lists and dicts, not OmegaConf containers.
     return instantiate(plain, _convert_="all", **kwargs)
 
 
-def make_shape(s) -> shp.Shape:
-    """A Shape from a shape option (not for shape=file, which is a particle set), split in two if s.split_gap > 0."""
+def make_shape(s):
+    """A Shape (2D) or Solid (3D, registry.SOLIDS) from a shape option (not for shape=file, which is a particle set),
+    split in two if s.split_gap > 0."""
     if s["shape"] == "file":
         raise ValueError("make_shape: shape 'file' is a particle set, not a region")
     shape = _build(s, SHAPE_APP_KEYS)
     gap = float(s.get("split_gap", 0.0))
+    if isinstance(shape, sol.Solid):
+        return split_solid(shape, gap, solid_center(shape)[0]) if gap > 0 else shape
     return split_shape(shape, gap, float(s["center"][0])) if gap > 0 else shape
+
+
+def solid_center(solid: sol.Solid) -> list[float]:
+    """The centre of a solid's bounding box: where the app cuts, scales and frames it."""
+    b = solid.bbox
+    return [0.5 * (b[a] + b[a + 3]) for a in range(3)]
+
+
+def split_solid(solid: sol.Solid, gap: float, cut_x: float) -> sol.Solid:
+    """``solid`` cut by the plane x = cut_x, the part at x < cut_x moved by -gap/2 along x, the rest by +gap/2."""
+    half = 0.5 * gap
+    shift = torch.tensor([half, 0.0, 0.0], dtype=torch.float64)
+
+    def inside(p: torch.Tensor) -> torch.Tensor:
+        d = shift.to(p.device)
+        left = (p[:, 0] < cut_x - half) & solid.contains(p + d)
+        right = (p[:, 0] >= cut_x + half) & solid.contains(p - d)
+        return left | right
+
+    b = solid.bbox
+    return sol.Solid(inside, (b[0] - half, b[1], b[2], b[3] + half, b[4], b[5]), solid.volume,
+                     f"split({solid.name}, gap={gap:g})")
+
+
+def scaled_solid(solid: sol.Solid, center, scale: float, offset) -> sol.Solid:
+    """``solid`` scaled by ``scale`` about ``center`` and moved by ``offset``: x -> c + scale (x - c) + offset."""
+    c = torch.tensor([float(v) for v in center], dtype=torch.float64)
+    o = torch.tensor([float(v) for v in offset], dtype=torch.float64)
+
+    def inside(p: torch.Tensor) -> torch.Tensor:
+        return solid.contains(c.to(p.device) + (p - c.to(p.device) - o.to(p.device)) / scale)
+
+    b = solid.bbox
+    lo = [float(c[a] + scale * (b[a] - c[a]) + o[a]) for a in range(3)]
+    hi = [float(c[a] + scale * (b[a + 3] - c[a]) + o[a]) for a in range(3)]
+    volume = None if solid.volume is None else solid.volume * scale ** 3
+    return sol.Solid(inside, (*lo, *hi), volume, f"scaled({solid.name}, {scale:g})")
 
 
 def split_shape(shape: shp.Shape, gap: float, cut_x: float) -> shp.Shape:
@@ -94,10 +138,11 @@ def make_particles(scene_cfg, material_cfg, grid: Grid, dtype: torch.dtype, seed
                          nu=torch.full_like(p.mass.to(dtype), float(material_cfg.nu)),
                          material=torch.zeros_like(p.material), v=None if p.v is None else p.v.to(dtype),
                          F=None if p.F is None else p.F.to(dtype), C=None if p.C is None else p.C.to(dtype))
-    p = shp.sample_particles(make_shape(body), grid.dx, ppc=scene_cfg.ppc, jitter=scene_cfg.jitter, seed=seed,
-                             density=scene_cfg.density, E=material_cfg.E, nu=material_cfg.nu, dtype=dtype)
+    sample = sol.sample_particles_3d if grid.dim == 3 else shp.sample_particles
+    p = sample(make_shape(body), grid.dx, ppc=scene_cfg.ppc, jitter=scene_cfg.jitter, seed=seed,
+               density=scene_cfg.density, E=material_cfg.E, nu=material_cfg.nu, dtype=dtype)
     if any(float(v) != 0.0 for v in scene_cfg.velocity):
-        p.v = torch.tensor(list(scene_cfg.velocity), dtype=dtype).expand(p.n, 2).clone()
+        p.v = torch.tensor(list(scene_cfg.velocity), dtype=dtype).expand(p.n, grid.dim).clone()
     if scene_cfg.get("color", False):
         p.color = picture_colors(body, p.x).to(dtype)
     return p
@@ -128,10 +173,15 @@ def make_simulator(sim_cfg, material_cfg, grid: Grid, particles: Particles) -> S
                      out_of_domain=sim_cfg.out_of_domain, backend=sim_cfg.backend, dt_policy="warn")
 
 
-def target_region(target_cfg) -> shp.Shape:
-    """The target Shape: ``region``, or for kind=body ``region`` (the body's shape) scaled about its centre by
-    ``scale`` and moved by ``offset``."""
+def target_region(target_cfg):
+    """The target Shape (a Solid in 3D): ``region``, or for kind=body ``region`` (the body's shape) scaled about its
+    centre by ``scale`` and moved by ``offset``."""
     r = target_cfg.region
+    if registry.shape_dim(r.shape) == 3:
+        solid = make_shape(r)
+        if getattr(target_cfg, "kind", "region") == "body":
+            solid = scaled_solid(solid, region_center(target_cfg), float(target_cfg.scale), list(target_cfg.offset))
+        return solid
     if getattr(target_cfg, "kind", "region") == "body":
         scale, offset = float(target_cfg.scale), [float(v) for v in target_cfg.offset]
         moved = {"center": [float(r.center[0]) + offset[0], float(r.center[1]) + offset[1]],
@@ -152,22 +202,31 @@ def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
     ``region``, which is the body's shape), so M = N and row p is particle p's target (the position loss)."""
     if body is not None and getattr(target_cfg, "kind", "region") == "body":
         scale, offset = float(target_cfg.scale), [float(v) for v in target_cfg.offset]
-        c = torch.tensor([float(v) for v in target_cfg.region.center], dtype=dtype)
+        c = torch.tensor(region_center(target_cfg), dtype=dtype)
         x = c + scale * (body.x.detach().to("cpu", dtype) - c) + torch.tensor(offset, dtype=dtype)
         # Each point carries its particle's mass over the density (make_loss multiplies the density back): the
         # mapped body weighs what the body weighs.
         return x, body.vol.detach().to("cpu", dtype).clone(), target_region(target_cfg)
     region = target_region(target_cfg)
     dx = grid.dx / int(refine)
-    x = shp.sample_points(region, dx, ppc=target_cfg.ppc, seed=seed, dtype=dtype)
+    sample = sol.sample_points_3d if grid.dim == 3 else shp.sample_points
+    x = sample(region, dx, ppc=target_cfg.ppc, seed=seed, dtype=dtype)
     if x.shape[0] == 0:
         raise ValueError(f"target {target_cfg.region.shape!r} holds no lattice point at this resolution; make it "
                          f"larger or raise sim.n_cells")
-    mass = torch.full((x.shape[0],), dx * dx / target_cfg.ppc, dtype=dtype)
+    mass = torch.full((x.shape[0],), dx ** grid.dim / target_cfg.ppc, dtype=dtype)
     if target_cfg.get("mass_from_image", False):
         ink = 1.0 - picture_colors(target_cfg.region, x).to(dtype).mean(1)
         mass = mass * ink.clamp_min(1e-3)
     return x, mass, region
+
+
+def region_center(target_cfg) -> list[float]:
+    """The centre a kind=body target scales about: the region's ``center`` (2D), its bounding box's centre (3D)."""
+    r = target_cfg.region
+    if registry.shape_dim(r.shape) == 3:
+        return solid_center(make_shape(OmegaConf.merge(r, {"split_gap": 0.0})))
+    return [float(v) for v in r.center]
 
 
 def target_refine(loss_cfg) -> int:
@@ -214,7 +273,7 @@ def make_loss(loss_cfg, grid: Grid, particles: Particles, target_x, target_mass,
 def make_controls(control_cfg, steps: int, particles: Particles) -> ControlSchedule:
     """Neutral F controls every ``stride`` steps of the horizon, for the particles' count, dtype and device."""
     controls = _build(control_cfg)(steps=steps, n=particles.n, dtype=particles.dtype, device=particles.x.device,
-                                   requires_grad=False)
+                                   requires_grad=False, dim=particles.x.shape[1])
     # mode=set: the neutral control at step 0 is the particles' own F (a body started from a previous run's state).
     if control_cfg.mode == "set" and particles.F is not None and 0 in controls.controls:
         controls.controls[0] = particles.F.detach().clone()

@@ -36,6 +36,7 @@ NONFINITE = ("skip", "stop")
 # Beyond these a run cannot work (a grid or horizon that cannot be allocated, masses whose squares under/overflow
 # in the losses, a CFL step that underflows): refused with the key instead of failing deep inside.
 MAX_CELLS = 4096
+MAX_CELLS_3D = 256  # 257^3 nodes: ~17 million, the most a 3D grid of this CPU build holds in reasonable memory
 MAX_STEPS = 10_000_000
 DENSITY_RANGE = (1e-30, 1e30)
 MAX_SPEED = 1e100
@@ -132,10 +133,94 @@ class ParticleFileConfig:
     path: str = MISSING  # ~ is expanded
 
 
+@dataclass
+class SolidConfig:
+    """A region of the unit cube for a 3D simulation (sim.dim=3): ``_target_`` a factory returning a Solid, its
+    arguments the option's keys (world units). The app places a split, a scaled body and the pictures by the centre
+    of the solid's bounding box."""
+
+    _target_: str = MISSING
+    shape: str = MISSING
+    # > 0: cut the solid by the plane x = its bounding box's centre and move the halves this far apart along x.
+    split_gap: float = 0.0
+
+
+@dataclass
+class SphereConfig(SolidConfig):
+    _target_: str = target_name(registry.SOLIDS["sphere"])
+    shape: str = "sphere"
+    center: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    radius: float = 0.2
+
+
+@dataclass
+class BoxConfig(SolidConfig):
+    _target_: str = target_name(registry.SOLIDS["box"])
+    shape: str = "box"
+    center: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    size: List[float] = field(default_factory=lambda: [0.3, 0.3, 0.3])  # edge lengths (x, y, z)
+
+
+@dataclass
+class TorusConfig(SolidConfig):
+    _target_: str = target_name(registry.SOLIDS["torus"])
+    shape: str = "torus"
+    center: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    major_radius: float = 0.2
+    minor_radius: float = 0.08  # < major_radius: a ring with a hole (genus 1)
+    axis: str = "z"  # the axis through the hole
+
+
+@dataclass
+class CapsuleConfig(SolidConfig):
+    _target_: str = target_name(registry.SOLIDS["capsule"])
+    shape: str = "capsule"
+    a: List[float] = field(default_factory=lambda: [0.35, 0.5, 0.5])  # the ends of its axis
+    b: List[float] = field(default_factory=lambda: [0.65, 0.5, 0.5])
+    radius: float = 0.1
+
+
+@dataclass
+class CylinderConfig(SolidConfig):
+    _target_: str = target_name(registry.SOLIDS["cylinder"])
+    shape: str = "cylinder"
+    center: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    radius: float = 0.15
+    height: float = 0.3
+    axis: str = "z"
+
+
+@dataclass
+class MeshConfig(SolidConfig):
+    """The inside of a closed triangle mesh file (PLY, OBJ, STL, ... through trimesh), voxelized."""
+
+    _target_: str = target_name(registry.SOLIDS["mesh"])
+    shape: str = "mesh"
+    source: str = MISSING  # the mesh file (~ is expanded); ${mpmtorch_data:blob.ply} is the shipped one
+    center: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    size: float = 0.5  # the longest side of its bounding box (world units)
+    voxel_res: int = 64  # voxels along the longest side: the resolution of the inside test
+
+
+@dataclass
+class CloudConfig(SolidConfig):
+    """The voxels of side ``voxel`` that hold a point of a 3D point-cloud file (PLY, CSV, XYZ, NPY, NPZ)."""
+
+    _target_: str = target_name(registry.SOLIDS["cloud"])
+    shape: str = "cloud"
+    path: str = MISSING  # ~ is expanded
+    voxel: float = 0.03  # world units, after placing; about the cloud's point spacing there
+    center: Optional[List[float]] = field(default_factory=lambda: [0.5, 0.5, 0.5])  # null: where the file puts it
+    size: Optional[float] = 0.5  # the longest side of its bounding box; null: the file's
+
+
 REGION_SCHEMAS = {cls.shape: cls for cls in (DiskConfig, RingConfig, HolesConfig, StarConfig, HeartConfig,
                                              RectangleConfig, TextConfig, ImageConfig)}
-BODY_SCHEMAS = {**REGION_SCHEMAS, "file": ParticleFileConfig}
+SOLID_SCHEMAS = {cls.shape: cls for cls in (SphereConfig, BoxConfig, TorusConfig, CapsuleConfig, CylinderConfig,
+                                            MeshConfig, CloudConfig)}
+BODY_SCHEMAS = {**REGION_SCHEMAS, **SOLID_SCHEMAS, "file": ParticleFileConfig}
 assert set(REGION_SCHEMAS) == set(registry.SHAPES), "a shape of registry.SHAPES has no schema"
+assert set(SOLID_SCHEMAS) == set(registry.SOLIDS), "a solid of registry.SOLIDS has no schema"
 
 
 @dataclass
@@ -204,7 +289,8 @@ MATERIAL_SCHEMAS = {name: _material_schema(cls) for name, cls in registry.materi
 
 @dataclass
 class SimConfig:
-    n_cells: int = 32  # cells per axis of the unit square
+    dim: int = 2  # 2: the unit square (2D shapes), 3: the unit cube (3D solids; sim=small3d)
+    n_cells: int = 32  # cells per axis of the unit square (cube)
     steps: int = 60
     dt: Optional[float] = None  # None: cfl * the CFL estimate
     cfl: float = 0.5
@@ -475,18 +561,65 @@ def _target_of(node) -> str:
     return str(node.get("_target_", ""))
 
 
-def validate_shape(s, key: str, body: bool = False) -> None:
-    """Range checks of a shape option; ``body`` allows a particle file (shape=file)."""
-    kinds = BODY_SCHEMAS if body else REGION_SCHEMAS
+def _group_hint(key: str) -> str:
+    """The config group that picks the shape at ``key`` (scene / target), for messages."""
+    return "scene" if key.startswith("scene") else "target"
+
+
+def dimension_mismatch(name: str, shape_dim: int, dim: int, key: str) -> str:
+    """The sentence that refuses a 2D shape in a 3D simulation and the other way round."""
+    group = _group_hint(key)
+    if dim == 3:
+        example = "sphere" if group == "scene" else "torus"
+        return (f"{name!r} is a 2D shape but the simulation is 3D (sim.dim=3); choose a 3D shape "
+                f"({', '.join(registry.SOLIDS)}; e.g. {group}={example}) or a 2D simulation (sim=small)")
+    example = "disk" if group == "scene" else "ring"
+    return (f"{name!r} is a 3D solid but the simulation is 2D (sim.dim={dim}); choose a 2D shape "
+            f"({', '.join(registry.SHAPES)}; e.g. {group}={example}) or a 3D simulation (sim=small3d)")
+
+
+def validate_solid(s, key: str) -> None:
+    """Range checks of a 3D shape option (registry.SOLIDS)."""
+    for k in ("center", "a", "b"):
+        if s.get(k) is not None:
+            _check(len(s[k]) == 3, f"{key}.{k}", f"needs 3 entries (x, y, z), got {list(s[k])}")
+    for k in ("radius", "major_radius", "minor_radius", "height", "voxel"):
+        if k in s:
+            _check(s[k] > 0, f"{key}.{k}", f"must be positive, got {s[k]}")
+    if s.shape == "box":
+        _check(len(s["size"]) == 3 and all(v > 0 for v in s["size"]), f"{key}.size",
+               f"needs 3 positive edge lengths (x, y, z), got {list(s['size'])}")
+    elif s.get("size") is not None:
+        _check(s["size"] > 0, f"{key}.size", f"must be positive, got {s['size']}")
+    if s.shape == "torus":
+        _check(s.minor_radius < s.major_radius, f"{key}.minor_radius",
+               f"must be smaller than major_radius ({s.major_radius}), or the torus has no hole; got {s.minor_radius}")
+    if "axis" in s:
+        _check(s.axis in ("x", "y", "z"), f"{key}.axis", f"must be x, y or z, got {s.axis!r}")
+    if "voxel_res" in s:
+        _check(2 <= s.voxel_res <= 256, f"{key}.voxel_res", f"must be in [2, 256], got {s.voxel_res}")
+    _check(s.split_gap >= 0, f"{key}.split_gap", f"must be >= 0, got {s.split_gap}")
+
+
+def validate_shape(s, key: str, body: bool = False, dim: int = 2) -> None:
+    """Range checks of a shape option; ``body`` allows a particle file (shape=file); ``dim`` is the simulation's
+    dimension (sim.dim), which a shape's must match (a particle file's is checked when it is read)."""
+    kinds = BODY_SCHEMAS if body else {**REGION_SCHEMAS, **SOLID_SCHEMAS}
     name = s.get("shape")
     _check(name in kinds, f"{key}.shape", f"must be one of {list(kinds)}, got {name!r}"
            + ("" if body or name != "file" else " (a particle file is a body, not a region)"))
-    factory = {**registry.SHAPES, **registry.PARTICLE_SETS}[name]
-    known = {target_name(f) for f in {**registry.SHAPES, **registry.PARTICLE_SETS}.values()}
+    factories = {**registry.SHAPES, **registry.SOLIDS, **registry.PARTICLE_SETS}
+    factory = factories[name]
+    known = {target_name(f) for f in factories.values()}
     # A user's own factory is welcome; a built-in one must be the shape the name says.
     _check(_target_of(s) not in known or _target_of(s) == target_name(factory), f"{key}.shape",
            f"is {name!r} but _target_ is {_target_of(s)}; choose the shape with shape@{key}={name}")
     if name == "file":
+        return
+    shape_dim = registry.shape_dim(name)
+    _check(shape_dim == dim, key, dimension_mismatch(name, shape_dim, dim, key))
+    if dim == 3:
+        validate_solid(s, key)
         return
     _check(len(s.center) == 2 and len(s.size) == 2, key, "center and size need 2 entries each")
     _check(all(v > 0 for v in s.size), f"{key}.size", f"must be positive, got {list(s.size)}")
@@ -505,11 +638,15 @@ def validate_common(cfg) -> None:
     """Unknown keys, unset values and range checks of what morph and simulate share (after Hydra's type checks)."""
     check_keys(cfg)
     sim, mat = cfg.sim, cfg.material
-    _check(8 <= sim.n_cells <= MAX_CELLS, "sim.n_cells", f"must be in [8, {MAX_CELLS}], got {sim.n_cells:.3g}")
+    _check(sim.dim in (2, 3), "sim.dim", f"must be 2 or 3, got {sim.dim}")
+    D = int(sim.dim)
+    cap = MAX_CELLS if D == 2 else MAX_CELLS_3D
+    _check(8 <= sim.n_cells <= cap, "sim.n_cells", f"must be in [8, {cap}] for a {D}D grid, got {sim.n_cells:.3g}")
     _check(1 <= sim.steps <= MAX_STEPS, "sim.steps", f"must be in [1, {MAX_STEPS:.0e}], got {sim.steps:.3g}")
     _check(sim.dt is None or sim.dt > 0, "sim.dt", f"must be positive or null, got {sim.dt}")
     _check(0 < sim.cfl <= 1, "sim.cfl", f"must be in (0, 1], got {sim.cfl}")
-    _check(len(sim.gravity) == 2, "sim.gravity", "needs 2 entries")
+    _check(len(sim.gravity) == D, "sim.gravity", f"needs {D} entries (one per axis of the {D}D grid), got "
+           f"{list(sim.gravity)}")
     _check(sim.drag >= 0, "sim.drag", "must be >= 0")
     _check(sim.walls in WALLS, "sim.walls", f"must be one of {list(WALLS)}, got {sim.walls!r}")
     _check(0 <= sim.wall_band <= sim.n_cells // 4, "sim.wall_band", "must be in [0, n_cells / 4]")
@@ -533,12 +670,12 @@ def validate_common(cfg) -> None:
     _check(DENSITY_RANGE[0] <= cfg.scene.density <= DENSITY_RANGE[1], "scene.density",
            f"must be in [{DENSITY_RANGE[0]:.0e}, {DENSITY_RANGE[1]:.0e}] (squared masses in the losses under/overflow "
            f"beyond), got {cfg.scene.density:.3g}")
-    _check(len(cfg.scene.velocity) == 2 and all(math.isfinite(v) and abs(v) <= MAX_SPEED for v in cfg.scene.velocity),
-           "scene.velocity", f"needs 2 finite entries of magnitude <= {MAX_SPEED:.0e} (the CFL step of a faster body "
+    _check(len(cfg.scene.velocity) == D and all(math.isfinite(v) and abs(v) <= MAX_SPEED for v in cfg.scene.velocity),
+           "scene.velocity", f"needs {D} finite entries of magnitude <= {MAX_SPEED:.0e} (the CFL step of a faster body "
            f"underflows to 0), got {list(cfg.scene.velocity)}")
     _check(not cfg.scene.get("color", False) or cfg.scene.body.shape == "image", "scene.color",
            "colours come from the body's picture: scene.color=true needs an image body (scene=image)")
-    validate_shape(cfg.scene.body, "scene.body", body=True)
+    validate_shape(cfg.scene.body, "scene.body", body=True, dim=D)
     lg = cfg.logging
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")
@@ -546,6 +683,8 @@ def validate_common(cfg) -> None:
     kinds = ("mass", "points", "ellipses")  # mpmtorch.app.pictures.RENDER_KINDS
     _check(len(lg.render) >= 1 and all(k in kinds for k in lg.render), "logging.render",
            f"each entry must be one of {list(kinds)} (several at once are drawn side by side), got {list(lg.render)}")
+    _check(D == 2 or "ellipses" not in lg.render, "logging.render", "the F ellipses are a 2D picture; a 3D run "
+           "draws mass (three projected views) and points (lit particles): logging.render=[mass] or [mass,points]")
 
 
 # Loss terms that say how to arrive, not where: a loss needs another term besides them.
@@ -586,12 +725,13 @@ def chain_target(region, override, key: str):
 def validate(cfg) -> None:
     """Unknown keys, unset values and range checks of a MorphConfig (after Hydra's type checks)."""
     validate_common(cfg)
-    validate_shape(cfg.target.region, "target.region")
+    D = int(cfg.sim.dim)
+    validate_shape(cfg.target.region, "target.region", dim=D)
     tg = cfg.target
     _check(tg.ppc > 0, "target.ppc", "must be positive")
     _check(tg.kind in TARGET_KINDS, "target.kind", f"must be one of {list(TARGET_KINDS)}, got {tg.kind!r}")
     _check(tg.scale > 0, "target.scale", f"must be positive, got {tg.scale}")
-    _check(len(tg.offset) == 2, "target.offset", "needs 2 entries")
+    _check(len(tg.offset) == D, "target.offset", f"needs {D} entries (one per axis), got {list(tg.offset)}")
     if tg.kind == "body":
         _check(cfg.scene.body.shape != "file" and not cfg.init_from, "target.kind",
                "kind=body maps the body one-to-one and pictures it by its shape: it needs a built-in or image "
@@ -599,7 +739,7 @@ def validate(cfg) -> None:
         _check(not cfg.chain_targets, "chain_targets", "chain_targets override target.region, which kind=body "
                "does not use")
     for i, override in enumerate(cfg.chain_targets):
-        validate_shape(chain_target(tg.region, override, f"chain_targets[{i}]"), f"chain_targets[{i}]")
+        validate_shape(chain_target(tg.region, override, f"chain_targets[{i}]"), f"chain_targets[{i}]", dim=D)
     ls = cfg.loss
     weights = {name: ls[name].weight for name in ls}
     for name, w in weights.items():

@@ -26,6 +26,7 @@ from ..ops.stencil import margins
 from ..shapes.pointcloud_io import check_body, load_particles
 from . import build
 from . import pictures
+from . import pictures3d
 from .config import ConfigError, check_resumable, validate
 from .entry import hydra_main
 from .outputs import RunDirectoryError, guard_run_dir, save_controls, save_state, write_json
@@ -162,6 +163,12 @@ def _run_morph(cfg: DictConfig, out_dir: str) -> dict:
     save_state(os.path.join(out_dir, "final.npz"), particles, particles.initial_state())
     pictures.write_animation(os.path.join(out_dir, "animation.gif"), all_frames, fps=cfg.logging.fps,
                              mp4=cfg.logging.mp4)
+    if grid.dim == 3 and cfg.logging.video:
+        # A 3D shape is seen best turning: the final state as lit points from all around.
+        from ..pictures.animation import write_gif
+
+        write_gif(os.path.join(out_dir, "final_turntable.gif"), result["pictures"].turntable(particles.x,
+                                                                                             particles.mass), fps=8)
     tb.hparams(_hparams(cfg), {k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     tb.close()
     if failures:
@@ -204,6 +211,15 @@ def _failure(solver, sim, particles, cfg, stage: int, initial_loss: float) -> st
             f"weights and optim.step_size / optim.lr")
 
 
+def make_picture_context(cfg: DictConfig, grid, region, target_x, target_mass):
+    """The pictures of a run: PictureContext (2D) or PictureContext3D (sim.dim=3)."""
+    args = (grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend)
+    kw = dict(rest_density=float(cfg.scene.density), render_kinds=cfg.logging.render, target_x=target_x)
+    if grid.dim == 3:
+        return pictures3d.PictureContext3D(*args, target_mass=target_mass, **kw)
+    return pictures.PictureContext(*args, **kw)
+
+
 def make_body(cfg: DictConfig, grid, dtype):
     """The scene's particles; a particle file (scene.body shape=file) is checked: N > 0, finite values, positive
     masses, every particle inside the domain. A file that cannot be read is refused with the reader's message."""
@@ -218,6 +234,10 @@ def make_body(cfg: DictConfig, grid, dtype):
     if cfg.scene.body.shape == "file":
         path = os.path.expanduser(cfg.scene.body.path)
         check_body(particles, path)
+        if particles.x.shape[1] != grid.dim:
+            raise ConfigError(f"config key 'scene.body.path': {path!r} holds {particles.x.shape[1]}D particles but the "
+                              f"simulation is {grid.dim}D (sim.dim={grid.dim}); use a {particles.x.shape[1]}D sim "
+                              f"(sim={'small3d' if particles.x.shape[1] == 3 else 'small'}) or a {grid.dim}D file")
         _check_inside(particles.x, grid, int(cfg.sim.order), "scene.body.path", f"the particles of {path!r}")
     return particles
 
@@ -283,9 +303,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     def extra(done_now: bool) -> dict:
         return {"done": done_now, "initial_loss": initial_loss, "initial_loss_terms": initial_terms}
 
-    pictures_ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
-                                           rest_density=float(cfg.scene.density), render_kinds=cfg.logging.render,
-                                           target_x=target_x)
+    pictures_ctx = make_picture_context(cfg, grid, region, target_x, target_mass)
     gm = loss.term("grid_mass")
     progress = None
     if cfg.logging.progress and not done:
@@ -360,7 +378,7 @@ def _run_stage(cfg, out_dir, stage, grid, particles, dtype, tb, iter_offset, bod
     if gm is not None:
         metrics["mass_outside_target"] = gm.mass_outside_target(r.final)
     write_json(os.path.join(out_dir, f"metrics_stage{stage}.json"), metrics)
-    return {"metrics": metrics, "frames": frames, "final_state": r.final.detach()}
+    return {"metrics": metrics, "frames": frames, "final_state": r.final.detach(), "pictures": pictures_ctx}
 
 
 def main() -> None:

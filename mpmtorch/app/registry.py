@@ -17,7 +17,9 @@ from ..control.mass_control import MassControl
 from ..control.material_control import MaterialControl
 from ..control.solvers import Algorithm1, JointOptimizer
 from ..physics.materials import Material, TorchStress
+from ..shapes import meshes as _meshes
 from ..shapes import primitives as _shp
+from ..shapes import solids as _solids
 from ..shapes.images import image_shape
 from ..shapes.pointcloud_io import load_particles
 
@@ -64,6 +66,25 @@ SHAPES: dict[str, Callable] = {
     "text": _shp.text,
     "image": image_shape,
 }
+# Regions of space (factories returning a Solid), for a 3D simulation (sim.dim=3): the built-in solids, the inside of
+# a closed triangle mesh file and the voxels of a 3D point-cloud file.
+SOLIDS: dict[str, Callable] = {
+    "sphere": _solids.sphere,
+    "box": _solids.box,
+    "torus": _solids.torus,
+    "capsule": _solids.capsule,
+    "cylinder": _solids.cylinder,
+    "mesh": _meshes.mesh_solid,
+    "cloud": _meshes.cloud_solid,
+}
+assert not set(SOLIDS) & set(SHAPES), "a shape name is both 2D and 3D"
+
+
+def shape_dim(name: str):
+    """The dimension of shape ``name``: 2 (registry.SHAPES), 3 (registry.SOLIDS), None (a particle file: its own)."""
+    return 2 if name in SHAPES else 3 if name in SOLIDS else None
+
+
 # Bodies that are a particle set rather than a region (scene.body only).
 PARTICLE_SETS: dict[str, Callable] = {"file": load_particles}
 

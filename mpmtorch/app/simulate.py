@@ -22,7 +22,7 @@ from . import build
 from . import pictures
 from .config import ConfigError, validate_common
 from .entry import hydra_main
-from .morph import make_body
+from .morph import make_body, make_picture_context
 from ..shapes.pointcloud_io import atomic_writer
 from .outputs import guard_run_dir, load_controls, save_state, write_json
 from .rundir import RunDirLock, commit
@@ -56,10 +56,13 @@ def _run_simulate(cfg: DictConfig, out_dir: str) -> dict:
                               f"particles but this scene has {particles.n}; use the morph run's scene settings")
         # Control steps past the horizon never act.
     elif cfg.set_F is not None:
-        if len(cfg.set_F) != 4:
-            raise ConfigError(f"config key 'set_F': needs 4 entries [F00, F01, F10, F11], got {list(cfg.set_F)}")
-        U = torch.tensor(list(cfg.set_F), dtype=dtype, device=particles.x.device).reshape(1, 2, 2)
-        U = U.expand(particles.n, 2, 2).contiguous()
+        D = grid.dim
+        if len(cfg.set_F) != D * D:
+            names = ", ".join(f"F{i}{j}" for i in range(D) for j in range(D))
+            raise ConfigError(f"config key 'set_F': needs {D * D} entries [{names}] on a {D}D grid, got "
+                              f"{list(cfg.set_F)}")
+        U = torch.tensor(list(cfg.set_F), dtype=dtype, device=particles.x.device).reshape(1, D, D)
+        U = U.expand(particles.n, D, D).contiguous()
         controls = FControl({0: U}, "set")
     sim = build.make_simulator(cfg.sim, cfg.material, grid, particles)
     # Every check has passed: from here on the run writes.
@@ -77,8 +80,7 @@ def _run_simulate(cfg: DictConfig, out_dir: str) -> dict:
         np.savez(f, steps=np.array(r.frame_steps), x=np.stack([x.cpu().numpy() for x in r.frames]))
     region = build.make_shape(cfg.scene.body) if cfg.scene.body.shape != "file" else None
     if region is not None:
-        ctx = pictures.PictureContext(grid, region, cfg.logging.render_px, int(cfg.sim.order), cfg.sim.backend,
-                                      rest_density=float(cfg.scene.density))
+        ctx = make_picture_context(cfg, grid, region, particles.x, particles.vol)
         frames = [ctx.mass_frame(x, particles.mass) for x in r.frames]
         pictures.write_animation(os.path.join(out_dir, "animation.gif"), frames, fps=cfg.logging.fps)
     m = particles.mass.detach()

@@ -93,20 +93,29 @@ class NeoHookean(Material):
 
 class Fluid(Material):
     """Weakly compressible fluid: tau = k J (J - 1) I with bulk modulus k = lam + mu (from E, nu). After every step F
-    is reset to sqrt(J) I, which keeps J and drops the irrelevant shear (as in mpm88)."""
+    is reset to J^(1/D) I (sqrt(J) I in 2D, cbrt(J) I in 3D), which keeps J and drops the irrelevant shear (as in
+    mpm88); an inverted F (J < 0, which a fluid cannot reach from J > 0 without a control) resets to 0."""
 
     kernel_id = KERNEL_FLUID
 
     def reset(self, F: torch.Tensor) -> torch.Tensor:
-        J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
-        eye = torch.eye(2, dtype=F.dtype, device=F.device)
-        return torch.sqrt(J.clamp_min(0))[:, None, None] * eye
+        D = F.shape[-1]
+        if D == 2:
+            J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+            root = torch.sqrt(J.clamp_min(0))
+        else:
+            from .plasticity3d import det3
+
+            root = torch.pow(det3(F).clamp_min(0), 1.0 / 3.0)
+        eye = torch.eye(D, dtype=F.dtype, device=F.device)
+        return root[:, None, None] * eye
 
 
 class Snow(Material):
     """Stomakhin et al. 2013: fixed-corotated elasticity of the elastic part F_E with hardened Lame parameters
     mu e^{xi (1 - Jp)}, lam e^{xi (1 - Jp)}; after each step the singular values of F_E are clamped to
-    [1 - theta_c, 1 + theta_s] and the change of volume goes into Jp."""
+    [1 - theta_c, 1 + theta_s] and the change of volume goes into Jp. In 3D the clamp is
+    :func:`mpmtorch.physics.plasticity3d.clamp_singular_values_3d` (the same rule per singular value)."""
 
     kernel_id = KERNEL_FIXED_COROTATED
     plastic_state = ("Jp",)
@@ -125,7 +134,12 @@ class Snow(Material):
         return mu * h, lam * h
 
     def project(self, F, plastic):
-        Fc, ratio = clamp_singular_values_2d(F, 1.0 - self.theta_c, 1.0 + self.theta_s)
+        if F.shape[-1] == 3:
+            from .plasticity3d import clamp_singular_values_3d
+
+            Fc, ratio = clamp_singular_values_3d(F, 1.0 - self.theta_c, 1.0 + self.theta_s)
+        else:
+            Fc, ratio = clamp_singular_values_2d(F, 1.0 - self.theta_c, 1.0 + self.theta_s)
         return Fc, {"Jp": (plastic["Jp"] * ratio).clamp(self.jp_min, self.jp_max)}
 
 

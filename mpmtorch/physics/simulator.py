@@ -360,12 +360,6 @@ class Simulator(nn.Module):
                 threshold = DEFAULT_MASS_THRESHOLD_RATIO * mean_mass
         elif threshold is None:
             threshold = DEFAULT_MASS_THRESHOLD_RATIO
-        if D == 3:
-            for k, m in enumerate(self.materials):
-                if counts[k] and (m.declares("project") or m.declares("reset")):
-                    raise ValueError(f"Simulator: material {type(m).__name__} (id {k}) has a plastic projection or "
-                                     f"an F reset that is 2D only; 3D supports the elastic built-in materials and "
-                                     f"torch stresses")
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []

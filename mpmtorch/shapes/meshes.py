@@ -28,7 +28,8 @@ import torch
 
 from .solids import Solid, Vec3, _triple, as_points_3d
 
-__all__ = ["mesh_solid", "load_mesh", "points_solid", "voxelize_mesh", "blob_mesh", "data_path", "BLOB_MESH"]
+__all__ = ["mesh_solid", "load_mesh", "points_solid", "cloud_solid", "voxelize_mesh", "blob_mesh", "data_path",
+           "BLOB_MESH"]
 
 PathLike = Union[str, os.PathLike]
 DEFAULT_VOXEL_RES = 128
@@ -215,6 +216,31 @@ def points_solid(points, voxel: float, name: str = "points") -> Solid:
     idx = np.minimum(np.floor((p - lo) / h).astype(np.int64), shape - 1)
     occupied[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return _grid_solid(occupied, lo, h, None, name)
+
+
+def cloud_solid(path: PathLike, voxel: float, center: Optional[Vec3] = None, size: Optional[float] = None) -> Solid:
+    """:func:`points_solid` of a 3D point-cloud file (PLY, CSV, XYZ, NPY, NPZ: read by
+    :func:`mpmtorch.shapes.pointcloud_io.load_point_cloud`), first placed like :func:`mesh_solid`: the centre of its
+    bounding box moved to ``center`` and its longest side scaled to ``size`` (defaults: as in the file). ``voxel``
+    is in world units after the placing; pick about the cloud's point spacing there."""
+    from .pointcloud_io import load_point_cloud
+
+    op = "cloud_solid"
+    name = os.path.basename(os.fspath(path))
+    p = load_point_cloud(path, dim=3, dtype=torch.float64).numpy()
+    if p.shape[0] == 0:
+        raise ValueError(f"{op}: {name!r} holds no points; nothing to make a solid of")
+    lo, hi = p.min(0), p.max(0)
+    extent = float((hi - lo).max())
+    if size is not None:
+        if not (isinstance(size, (int, float)) and math.isfinite(size) and size > 0):
+            raise ValueError(f"{op}: size must be a positive finite number, got {size!r}")
+        if not extent > 0:
+            raise ValueError(f"{op}: {name!r} has zero extent (all its points coincide); it cannot be scaled to a size")
+    scale = 1.0 if size is None else float(size) / extent
+    mid = 0.5 * (lo + hi)
+    target = mid if center is None else np.asarray(_triple(f"{op}: center", center))
+    return points_solid((p - mid) * scale + target, voxel, name=f"cloud({name})")
 
 
 def blob_mesh(subdivisions: int = 4):

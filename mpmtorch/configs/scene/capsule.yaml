@@ -1,0 +1,6 @@
+# A 3D body (capsule; needs sim.dim=3, e.g. sim=small3d): the shape is an option of the `shape` group.
+defaults:
+  - /shape@body: capsule
+  - _self_
+ppc: 8  # 2 x 2 x 2 per cell
+velocity: [0.0, 0.0, 0.0]

@@ -1,0 +1,6 @@
+# A 3D body (mesh; needs sim.dim=3, e.g. sim=small3d): the shape is an option of the `shape` group.
+defaults:
+  - /shape@body: mesh
+  - _self_
+ppc: 8  # 2 x 2 x 2 per cell
+velocity: [0.0, 0.0, 0.0]
