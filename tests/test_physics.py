@@ -146,9 +146,9 @@ def test_linear_and_angular_momentum_conserved(device, backend, order):
     p = randomized_body(grid)
     p = Particles(**{k: (getattr(p, k).to(device) if getattr(p, k) is not None else None)
                      for k in ("x", "mass", "vol", "E", "nu", "material", "v", "F", "C")})
-    # mass_threshold=0: the default threshold (1e-9 of the mean particle mass) drops the momentum of nearly empty
-    # nodes, a ~1e-10 relative leak; with 0 only exactly empty nodes (zero weight) are skipped.
-    sim = Simulator(grid, dt=2e-4, walls=Walls.none(), order=order, backend=backend, mass_threshold=0.0)
+    # The default threshold (eps^2 x the mean particle mass) drops nothing that round-off would not (the old 1e-9
+    # dropped the momentum of nearly empty nodes, a ~1e-10 relative leak: test_physics3d.py).
+    sim = Simulator(grid, dt=2e-4, walls=Walls.none(), order=order, backend=backend)
     s0 = sim.initial_state(p)
     s = sim.rollout(p, 50).final
     P0, P1 = (p.mass[:, None] * s0.v).sum(0), (p.mass[:, None] * s.v).sum(0)

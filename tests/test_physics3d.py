@@ -25,7 +25,6 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 F64 = torch.float64
 BACKENDS = ["compiled", "reference"]
-EXACT = 1e-300  # grid-mass threshold for the exact identities (see test_stress_free_free_fall_is_exact)
 
 
 def ball(n: int, center, radius: float, seed: int = 0, dtype=F64) -> torch.Tensor:
@@ -100,9 +99,8 @@ def test_stress_free_free_fall_is_exact(backend, dtype):
     p = Particles.uniform(x0, 1.0, grid.dx ** 3 / 8, 0.0, 0.3)
     v0 = torch.tensor([0.3, -0.2, 0.1], dtype=dtype)
     p.v = v0.expand(p.n, 3).clone()
-    # A node whose mass is below the threshold is left out of the update, which breaks exactness in 3D (corner
-    # weights are products of three small 1D weights): the exact identities are checked with a negligible threshold.
-    sim = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend, mass_threshold=EXACT)
+    # With the default grid-mass threshold (test_default_mass_threshold_keeps_nearly_empty_nodes).
+    sim = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend)
     s = sim.rollout(p, n_steps).final
     g = torch.tensor(gravity, dtype=F64)
     n = n_steps
@@ -116,7 +114,7 @@ def test_stress_free_free_fall_is_exact(backend, dtype):
 def test_mass_and_linear_momentum_are_conserved(backend):
     grid = Grid.cube(12)
     p = randomized_body(grid)
-    sim = Simulator(grid, dt=2e-4, gravity=(0, 0, 0), walls=Walls.none(), backend=backend, mass_threshold=EXACT)
+    sim = Simulator(grid, dt=2e-4, gravity=(0, 0, 0), walls=Walls.none(), backend=backend)
     s0 = sim.initial_state(p)
     s = sim.rollout(p, 15).final
     total = float(p.mass.sum())
@@ -134,7 +132,7 @@ def test_apic_angular_momentum_is_conserved(backend):
     # Spin it about a tilted axis through the centre: omega x (x - c) on top of the random velocities.
     omega = torch.tensor([1.0, -2.0, 3.0], dtype=F64)
     p.v = p.v + torch.linalg.cross(omega.expand(p.n, 3), p.x - 0.5)
-    sim = Simulator(grid, dt=2e-4, gravity=(0, 0, 0), walls=Walls.none(), backend=backend, mass_threshold=EXACT)
+    sim = Simulator(grid, dt=2e-4, gravity=(0, 0, 0), walls=Walls.none(), backend=backend)
     s0 = sim.initial_state(p)
     s = sim.rollout(p, 15).final
     L0, L1 = angular_momentum(p, s0, grid.dx), angular_momentum(p, s, grid.dx)
@@ -265,3 +263,39 @@ def test_sphere_to_torus_morph_tiny():
         losses.append(float(loss.detach()))
     assert all(math.isfinite(v) for v in losses)
     assert losses[-1] < losses[0], losses
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
+def test_default_mass_threshold_keeps_nearly_empty_nodes(backend, dtype):
+    """A particle 0.01 cells short of its stencil's edge on every axis gives its corner node a weight of
+    (0.01^2 / 2)^3 = 1.25e-13. The old default threshold (1e-9 x the mean particle mass) treated that node as empty:
+    its velocity was zeroed and the particle lost 1.25e-13 of its velocity (and the body that momentum) every step.
+    The default threshold (eps^2 of the dtype x the mean particle mass) keeps it: free fall stays exact, and the
+    gradients stay finite in float32 too."""
+    from mpmtorch.physics.simulator import default_mass_threshold
+
+    grid = Grid.cube(8)
+    # Quadratic stencil: base = floor(xi - 0.5), f = xi - base in [0.5, 1.5); f = 1.49 on every axis.
+    xi = 4.49
+    x0 = torch.full((1, 3), xi * grid.dx, dtype=dtype)
+    mass = 1e-3
+    p = Particles.uniform(x0, mass / (grid.dx ** 3 / 8), grid.dx ** 3 / 8, 0.0, 0.3)
+    v0 = torch.tensor([[1.0, 0.0, 0.5]], dtype=dtype)  # 0.004 cells in 5 steps: f stays below 1.5
+    p.v = v0.clone()
+    gravity, dt, n = (0.0, -1.0, 0.0), 1e-4, 5
+    corner = (0.5 * (1.5 - 1.49) ** 2) ** 3 * mass
+    assert corner < 1e-9 * mass and corner > default_mass_threshold(mass, dtype)
+    exact_v = v0.double() + n * dt * torch.tensor(gravity, dtype=F64)
+    tol = {F64: 2e-15, torch.float32: 5e-7}[dtype]  # a few ulps of |v| = 1
+    s = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend).rollout(p, n).final
+    assert float((s.v.double() - exact_v).abs().max()) <= tol
+    if dtype == F64:  # the old threshold's loss is far above float64 round-off
+        old = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend,
+                        mass_threshold=1e-9 * mass).rollout(p, n).final
+        assert float((old.v - exact_v).abs().max()) > 100 * tol
+    x = x0.clone().requires_grad_()
+    q = Particles(x=x, mass=p.mass, vol=p.vol, E=p.E, nu=p.nu, material=p.material, v=p.v)
+    s = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend).rollout(q, n).final
+    (g,) = torch.autograd.grad((s.x ** 2).sum() + (s.C ** 2).sum(), x)
+    assert bool(torch.isfinite(g).all())

@@ -18,7 +18,11 @@ from mpmtorch.app.morph import run_morph
 from mpmtorch.physics.stability import StabilityWarning
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
-PRESETS = ("draft", "balanced", "final")
+PRESETS_2D = ("draft", "balanced", "final")
+# The 3D presets (sim.dim=3), measured on experiment=sphere_to_torus3d, and composed with it (a 3D scene and target).
+PRESETS_3D = ("draft3d", "balanced3d", "final3d")
+PRESETS = PRESETS_2D + PRESETS_3D
+EXPERIMENT_3D = "experiment=sphere_to_torus3d"
 # The keys every preset sets (the study's axes).
 PRESET_KEYS = ("sim.n_cells", "sim.cfl", "sim.steps", "scene.ppc", "target.ppc", "control.stride",
                "optim.max_iterations", "optim.tol")
@@ -30,6 +34,7 @@ LOSS_RTOL = 0.15
 IOU_ATOL = 0.03
 EJECTED_ATOL = 0.03
 DRAFT_WALL_LIMIT_S = 30.0
+DRAFT3D_WALL_LIMIT_S = 60.0
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -40,6 +45,11 @@ def _registered():
 def _compose(overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         return compose(config_name="morph", overrides=list(overrides))
+
+
+def _with_scene(name, overrides):
+    """A 3D preset needs a 3D scene and target (a 2D one is refused): the experiment it was measured on."""
+    return ([EXPERIMENT_3D] if name in PRESETS_3D else []) + list(overrides)
 
 
 def _preset_file(name):
@@ -62,7 +72,7 @@ def test_every_preset_is_listed():
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_preset_composes_validates_and_sets_its_keys(name):
-    cfg = _compose([f"quality={name}"])
+    cfg = _compose(_with_scene(name, [f"quality={name}"]))
     validate(cfg)
     raw = OmegaConf.load(_preset_file(name))
     for key in PRESET_KEYS:
@@ -81,8 +91,8 @@ def test_preset_composes_validates_and_sets_its_keys(name):
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_preset_keeps_the_physical_horizon(name):
-    # steps * cfl / n_cells is the horizon in units of dx / c: the presets keep the base's (60 * 0.5 / 32).
-    cfg = _compose([f"quality={name}"])
+    # steps * cfl / n_cells is the horizon in units of dx / c: the presets keep the base's (60 * 0.5 / 32), in 3D too.
+    cfg = _compose(_with_scene(name, [f"quality={name}"]))
     horizon = cfg.sim.steps * cfg.sim.cfl / cfg.sim.n_cells
     assert horizon == pytest.approx(60 * 0.5 / 32, rel=0.03)
 
@@ -118,3 +128,29 @@ def test_draft_runs_end_to_end_and_matches_its_documented_quality(tmp_path):
     assert m["loss"] < 0.1 * m["initial_loss"]
     for f in ("metrics.json", "final.npz", "controls.pt"):
         assert (tmp_path / "draft" / f).exists()
+
+
+def test_3d_presets_need_a_3d_scene():
+    with pytest.raises(Exception, match=r"'disk' is a 2D shape but the simulation is 3D"):
+        validate(_compose(["quality=draft3d"]))
+
+
+def test_draft3d_runs_end_to_end_and_matches_its_documented_quality(tmp_path):
+    doc = _documented("draft3d")
+    cfg = _compose([EXPERIMENT_3D, "quality=draft3d", "overwrite=true"] + STUDY_OVERRIDES)
+    threads = torch.get_num_threads()
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            t0 = time.perf_counter()
+            m = run_morph(cfg, str(tmp_path / "draft3d"))
+            wall = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads)
+    assert wall < DRAFT3D_WALL_LIMIT_S, f"draft3d took {wall:.1f} s"
+    assert not [w for w in caught if issubclass(w.category, StabilityWarning)]
+    assert m["stages"][-1]["rejected_nonfinite"] == 0
+    assert m["loss"] == pytest.approx(doc["loss"], rel=LOSS_RTOL)
+    assert m["iou"] == pytest.approx(doc["iou"], abs=IOU_ATOL)
+    assert m["ejected_mass_fraction"] == pytest.approx(doc["ejected"], abs=EJECTED_ATOL)
+    assert m["loss"] < 0.5 * m["initial_loss"]

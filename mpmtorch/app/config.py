@@ -640,6 +640,9 @@ def validate_common(cfg) -> None:
     sim, mat = cfg.sim, cfg.material
     _check(sim.dim in (2, 3), "sim.dim", f"must be 2 or 3, got {sim.dim}")
     D = int(sim.dim)
+    # First the body's dimension: a 2D scene on a 3D grid (or the other way) is the mistake to name, not the
+    # entry counts it then gets wrong.
+    validate_shape(cfg.scene.body, "scene.body", body=True, dim=D)
     cap = MAX_CELLS if D == 2 else MAX_CELLS_3D
     _check(8 <= sim.n_cells <= cap, "sim.n_cells", f"must be in [8, {cap}] for a {D}D grid, got {sim.n_cells:.3g}")
     _check(1 <= sim.steps <= MAX_STEPS, "sim.steps", f"must be in [1, {MAX_STEPS:.0e}], got {sim.steps:.3g}")
@@ -670,12 +673,13 @@ def validate_common(cfg) -> None:
     _check(DENSITY_RANGE[0] <= cfg.scene.density <= DENSITY_RANGE[1], "scene.density",
            f"must be in [{DENSITY_RANGE[0]:.0e}, {DENSITY_RANGE[1]:.0e}] (squared masses in the losses under/overflow "
            f"beyond), got {cfg.scene.density:.3g}")
-    _check(len(cfg.scene.velocity) == D and all(math.isfinite(v) and abs(v) <= MAX_SPEED for v in cfg.scene.velocity),
+    # All zeros (at rest) has no dimension: [0, 0] is welcome on a 3D grid (e.g. scene=file's default).
+    at_rest = all(v == 0 for v in cfg.scene.velocity)
+    _check((len(cfg.scene.velocity) == D or at_rest) and all(math.isfinite(v) and abs(v) <= MAX_SPEED for v in cfg.scene.velocity),
            "scene.velocity", f"needs {D} finite entries of magnitude <= {MAX_SPEED:.0e} (the CFL step of a faster body "
            f"underflows to 0), got {list(cfg.scene.velocity)}")
     _check(not cfg.scene.get("color", False) or cfg.scene.body.shape == "image", "scene.color",
            "colours come from the body's picture: scene.color=true needs an image body (scene=image)")
-    validate_shape(cfg.scene.body, "scene.body", body=True, dim=D)
     lg = cfg.logging
     _check(lg.image_every >= 1 and lg.frames_every >= 1 and lg.fps >= 1, "logging", "image_every, frames_every and "
            "fps must be >= 1")

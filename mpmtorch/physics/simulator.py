@@ -56,8 +56,25 @@ from ..ops.stencil import margins
 OUT_OF_DOMAIN = ("clamp", "error")
 # The guard reports dt above dx / (c + |v|max) (CFL number 1); stable_dt's default of 0.5 leaves a safety factor.
 CFL_LIMIT = 1.0
-# Nodes whose mass is below this fraction of the mean particle mass are treated as empty (no division).
-DEFAULT_MASS_THRESHOLD_RATIO = 1e-9
+# The default grid-mass threshold: nodes whose mass is at or below it are treated as empty (no division, v_i = 0).
+# A node's mass is a sum of particle masses times products of D one-dimensional B-spline weights, and each 1D weight
+# goes to 0 at the edge of its support (quadratic: w = (1.5 - f)^2 / 2), so a node at a stencil's corner can receive
+# any small positive mass, far more often in 3D (a product of three small weights) than in 2D. Treating such a node as
+# empty is not harmless: the particles that touch it lose w_ip v_i of velocity and the body m_i v_i of momentum. The
+# old default, 1e-9 x the mean particle mass, dropped up to 4 nodes a step of a 100-particle ball falling freely on a
+# 16^3 grid: a velocity error of 2e-10 and a momentum error of 6e-11 (relative) after 30 steps, where the exact
+# answer is reached to round-off (1e-16) without the threshold. The threshold is now eps^2 of the dtype times the mean
+# particle mass, so a dropped node changes a particle's velocity by at most eps^2 (m_mean / m_p) |v|: below round-off.
+# Its floor, tiny / eps of the dtype, keeps a denormal node mass out of the division (1/m would overflow in the
+# backward).
+DEFAULT_MASS_THRESHOLD_RATIO = {torch.float32: torch.finfo(torch.float32).eps ** 2,
+                                torch.float64: torch.finfo(torch.float64).eps ** 2}
+
+
+def default_mass_threshold(mean_mass: float, dtype: torch.dtype) -> float:
+    """The grid-mass threshold a Simulator uses unless given one (see DEFAULT_MASS_THRESHOLD_RATIO)."""
+    info = torch.finfo(dtype)
+    return max(DEFAULT_MASS_THRESHOLD_RATIO[dtype] * float(mean_mass), info.tiny / info.eps)
 
 
 
@@ -190,7 +207,8 @@ class Simulator(nn.Module):
         backend: 'compiled' (fused C++ substep with hand-written backward) or 'reference' (pure torch, autograd).
         check_finite: raise NonFiniteError naming the step and quantity when a step produces NaN/inf.
         dt_policy: 'warn' | 'error' | 'ignore' when dt exceeds the CFL estimate at the start of a rollout.
-        mass_threshold: absolute grid-mass threshold; default 1e-9 x the mean particle mass.
+        mass_threshold: absolute grid-mass threshold (nodes at or below it are empty); default eps^2 of the dtype x
+            the mean particle mass, at least tiny / eps (see DEFAULT_MASS_THRESHOLD_RATIO for why).
         min_J: if > 0, raise SimulationError when a step leaves a particle with |det F| < min_J. Off by default
             (it costs a reduction per step): fixed-corotated has finite energy at J = 0 and zero Kirchhoff stress as
             F -> 0, so a body driven through J = 0 (a huge control, a crash into a wall) can stay crushed with
@@ -357,9 +375,9 @@ class Simulator(nn.Module):
                 raise ValueError(f"Simulator: Young's modulus E must be finite and >= 0 (0: stress-free) for every "
                                  f"particle; particle {i} has E = {float(p.E[i]):.3g}")
             if threshold is None:
-                threshold = DEFAULT_MASS_THRESHOLD_RATIO * mean_mass
+                threshold = default_mass_threshold(mean_mass, p.x.dtype)
         elif threshold is None:
-            threshold = DEFAULT_MASS_THRESHOLD_RATIO
+            threshold = default_mass_threshold(0.0, p.x.dtype)
         mu, lam = lame_parameters(p.E, p.nu)
         kernel = torch.zeros(n, dtype=torch.int32, device=p.x.device)
         groups = []

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..physics.particles import Particles
+from .lattice import MAX_LATTICE_POINTS, SAMPLER_CHUNK_POINTS, check_positive, lattice_points  # noqa: F401  (re-exported)
 
 __all__ = [
     "Shape",
@@ -51,10 +52,6 @@ Size = Union[float, Sequence[float]]
 
 # Point-in-polygon builds a [points, edges] table; this bounds its element count per chunk (~32 MB of float64).
 POLYGON_CHUNK_ELEMENTS = 1 << 22
-# Lattice candidates generated per chunk by the sampler (bounds the sampler's peak memory, not its output).
-SAMPLER_CHUNK_POINTS = 1 << 20
-# A lattice over the shape's bounding box with more candidates than this is refused: dx is almost surely a mistake.
-MAX_LATTICE_POINTS = 50_000_000
 # The heart outline: the classic parametric curve x = 16 sin^3 t, y = 13 cos t - 5 cos 2t - 2 cos 3t - cos 4t.
 HEART_VERTICES = 256
 # Text is rasterized at this font size (pixels) before it becomes a mask shape; larger means smoother outlines.
@@ -426,10 +423,7 @@ def rasterize(shape: Shape, extent: Sequence[float], width: int, height: int) ->
 # --------------------------------------------------------------------------------------------------- sampling
 
 
-def _check_positive(op: str, name: str, value) -> float:
-    if not isinstance(value, (int, float)) or not math.isfinite(value) or not value > 0:
-        raise ValueError(f"{op}: {name} must be a positive finite number, got {value!r}")
-    return float(value)
+_check_positive = check_positive  # the name the samplers' callers use
 
 
 def sample_points(shape: Shape, dx: float, ppc: float = 4, jitter: float = 0.0, seed: int = 0,
@@ -440,41 +434,14 @@ def sample_points(shape: Shape, dx: float, ppc: float = 4, jitter: float = 0.0, 
     This is the target point cloud of a shape, and the positions :func:`sample_particles` uses. Lattice spacing
     ``h = dx / sqrt(ppc)``; points at ``lattice_origin + (i + 1/2) h``, moved by a uniform offset in
     ``[-jitter h / 2, jitter h / 2]`` per axis (``0 <= jitter <= 1``, drawn from ``torch.Generator`` seeded with
-    ``seed``, so the same arguments give the same points). Points are ordered row by row (y, then x).
+    ``seed``, so the same arguments give the same points). Points are ordered row by row (y, then x). The sampler is
+    :func:`mpmtorch.shapes.lattice.lattice_points`, shared with the 3D one.
     """
     op = "sample_points"
     if not isinstance(shape, Shape):
         raise TypeError(f"{op}: shape must be a mpmtorch.shapes.Shape, got {type(shape).__name__}")
-    dx = _check_positive(op, "dx", dx)
-    ppc = _check_positive(op, "ppc", ppc)
-    if not isinstance(jitter, (int, float)) or not 0.0 <= jitter <= 1.0:
-        raise ValueError(f"{op}: jitter must be in [0, 1] (a fraction of the lattice spacing), got {jitter!r}")
-    if dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"{op}: dtype must be torch.float32 or torch.float64, got {dtype}")
-    ox, oy = _pair("lattice_origin", lattice_origin)
-    h = dx / math.sqrt(ppc)
-    xmin, ymin, xmax, ymax = shape.bbox
-    # Lattice indices whose (jittered) points can fall in the bounding box; one spare row/column on each side.
-    i0, i1 = math.floor((xmin - ox) / h - 0.5) - 1, math.ceil((xmax - ox) / h - 0.5) + 1
-    j0, j1 = math.floor((ymin - oy) / h - 0.5) - 1, math.ceil((ymax - oy) / h - 0.5) + 1
-    nx, ny = i1 - i0 + 1, j1 - j0 + 1
-    if nx * ny > MAX_LATTICE_POINTS:
-        raise ValueError(f"{op}: dx = {dx:.3g} with ppc = {ppc:.3g} needs {float(nx * ny):.3g} lattice points over the "
-                         f"bounding box of {shape.name} (limit {MAX_LATTICE_POINTS:,}); use a larger dx or a smaller "
-                         f"shape")
-    gen = torch.Generator().manual_seed(int(seed))
-    ii = (torch.arange(i0, i1 + 1, dtype=torch.float64) + 0.5) * h + ox  # [nx]
-    rows_per_chunk = max(1, SAMPLER_CHUNK_POINTS // nx)
-    kept = []
-    for j in range(j0, j1 + 1, rows_per_chunk):
-        jj = (torch.arange(j, min(j + rows_per_chunk, j1 + 1), dtype=torch.float64) + 0.5) * h + oy
-        gy, gx = torch.meshgrid(jj, ii, indexing="ij")
-        p = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=1)
-        if jitter > 0.0:
-            p = p + (torch.rand(p.shape, generator=gen, dtype=torch.float64) - 0.5) * (jitter * h)
-        kept.append(p[shape.contains(p)])
-    x = torch.cat(kept).to(dtype)
-    return x if device is None else x.to(device)
+    return lattice_points(op, shape.name, shape.contains, shape.bbox, dx, ppc, jitter, seed, dtype, device,
+                          _pair("lattice_origin", lattice_origin))
 
 
 def sample_particles(shape: Shape, dx: float, ppc: float = 4, jitter: float = 0.0, seed: int = 0,

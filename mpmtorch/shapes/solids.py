@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from ..physics.particles import Particles
-from .primitives import DEFAULT_E, DEFAULT_NU, MAX_LATTICE_POINTS, SAMPLER_CHUNK_POINTS, _check_positive
+from .lattice import check_positive as _check_positive, lattice_points
+from .primitives import DEFAULT_E, DEFAULT_NU
 
 __all__ = [
     "Solid",
@@ -286,43 +287,14 @@ def sample_points_3d(solid: Solid, dx: float, ppc: float = 8, jitter: float = 0.
 
     Lattice spacing ``h = dx / ppc^(1/3)``; points at ``lattice_origin + (i + 1/2) h``, moved by a uniform offset in
     ``[-jitter h / 2, jitter h / 2]`` per axis (``0 <= jitter <= 1``, from a ``torch.Generator`` seeded with
-    ``seed``: the same arguments give the same points). Points are ordered by z, then y, then x.
+    ``seed``: the same arguments give the same points). Points are ordered by z, then y, then x. The sampler is
+    :func:`mpmtorch.shapes.lattice.lattice_points`, shared with the 2D one.
     """
     op = "sample_points_3d"
     if not isinstance(solid, Solid):
         raise TypeError(f"{op}: solid must be a mpmtorch.shapes.Solid, got {type(solid).__name__}")
-    dx = _check_positive(op, "dx", dx)
-    ppc = _check_positive(op, "ppc", ppc)
-    if not isinstance(jitter, (int, float)) or not 0.0 <= jitter <= 1.0:
-        raise ValueError(f"{op}: jitter must be in [0, 1] (a fraction of the lattice spacing), got {jitter!r}")
-    if dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"{op}: dtype must be torch.float32 or torch.float64, got {dtype}")
-    o = _triple("lattice_origin", lattice_origin)
-    h = dx / ppc ** (1.0 / 3.0)
-    b = solid.bbox
-    # Lattice indices whose (jittered) points can fall in the bounding box; one spare layer on each side.
-    lo = [math.floor((b[a] - o[a]) / h - 0.5) - 1 for a in range(3)]
-    hi = [math.ceil((b[a + 3] - o[a]) / h - 0.5) + 1 for a in range(3)]
-    n = [hi[a] - lo[a] + 1 for a in range(3)]
-    total = n[0] * n[1] * n[2]
-    if total > MAX_LATTICE_POINTS:
-        raise ValueError(f"{op}: dx = {dx} with ppc = {ppc} needs {total:,} lattice points over the bounding box of "
-                         f"{solid.name} (limit {MAX_LATTICE_POINTS:,}); use a larger dx or a smaller solid")
-    gen = torch.Generator().manual_seed(int(seed))
-    xs = (torch.arange(lo[0], hi[0] + 1, dtype=torch.float64) + 0.5) * h + o[0]
-    ys = (torch.arange(lo[1], hi[1] + 1, dtype=torch.float64) + 0.5) * h + o[1]
-    layer = n[0] * n[1]
-    layers_per_chunk = max(1, SAMPLER_CHUNK_POINTS // layer)
-    kept = []
-    for k in range(lo[2], hi[2] + 1, layers_per_chunk):
-        zs = (torch.arange(k, min(k + layers_per_chunk, hi[2] + 1), dtype=torch.float64) + 0.5) * h + o[2]
-        gz, gy, gx = torch.meshgrid(zs, ys, xs, indexing="ij")
-        p = torch.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], dim=1)
-        if jitter > 0.0:
-            p = p + (torch.rand(p.shape, generator=gen, dtype=torch.float64) - 0.5) * (jitter * h)
-        kept.append(p[solid.contains(p)])
-    x = torch.cat(kept).to(dtype)
-    return x if device is None else x.to(device)
+    return lattice_points(op, solid.name, solid.contains, solid.bbox, dx, ppc, jitter, seed, dtype, device,
+                          _triple("lattice_origin", lattice_origin))
 
 
 def sample_particles_3d(solid: Solid, dx: float, ppc: float = 8, jitter: float = 0.0, seed: int = 0,
