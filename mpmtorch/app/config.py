@@ -521,7 +521,7 @@ class SimulateConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     controls_from: Optional[str] = None  # a morph run directory (or its controls.pt) whose controls to apply
-    set_F: Optional[List[float]] = None  # [F00, F01, F10, F11]: F of every particle at step 0 (report Fig. 2)
+    set_F: Optional[List[float]] = None  # F of every particle at step 0, row-major: 4 entries in 2D, 9 in 3D (Fig. 2)
     run_name: str = "simulate"
     output_root: str = "outputs"
     seed: int = 0

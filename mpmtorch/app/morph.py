@@ -5,6 +5,7 @@
     mpmtorch-morph ... resume=true                   # continue a killed run from its last checkpoint
     mpmtorch-morph chain=3                           # extend the animation (report §5.4) three times
     mpmtorch-morph -m optim=algorithm1,adam,lbfgs    # a local sweep (hydra/launcher=joblib for parallel jobs)
+    mpmtorch-morph experiment=sphere_to_torus3d      # 3D (sim.dim=3): sim=small3d scene=sphere target=torus
 
 Everything lands in the run directory (``outputs/<run_name>`` by default): the resolved config, metrics.json,
 controls per stage, initial and final point clouds, animation frames (GIF), and a ``tensorboard`` log directory.
@@ -184,7 +185,8 @@ def _to_dtype(p, dtype):
 
 def _hparams(cfg) -> dict:
     return {"algorithm": cfg.optim.algorithm, "mode": cfg.control.mode, "stride": cfg.control.stride,
-            "n_cells": cfg.sim.n_cells, "steps": cfg.sim.steps, "order": cfg.sim.order, "dtype": cfg.sim.dtype,
+            "dim": int(cfg.sim.get("dim", 2)), "n_cells": cfg.sim.n_cells, "steps": cfg.sim.steps,
+            "order": cfg.sim.order, "dtype": cfg.sim.dtype,
             "E": cfg.material.E, "nu": cfg.material.nu, "penalty": cfg.loss.grid_mass.penalty,
             "scene": cfg.scene.body.shape, "target": cfg.target.region.shape, "chain": cfg.chain}
 

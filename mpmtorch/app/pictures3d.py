@@ -99,7 +99,7 @@ class PictureContext3D:
             return max(float(r3.projected_density(x, mass, v, dx=self.grid.dx, backend=self.backend, **kw).max())
                        for v in VIEWS)
 
-    def _row(self, x: torch.Tensor, mass: torch.Tensor, kind: str, label: str = "") -> np.ndarray:
+    def row(self, x: torch.Tensor, mass: torch.Tensor, kind: str, label: str = "") -> np.ndarray:
         """One kind's three views side by side, labelled."""
         x = x.detach().to("cpu", torch.float64)
         mass = mass.detach().to("cpu", torch.float64)
@@ -115,24 +115,24 @@ class PictureContext3D:
 
     def mass_frame(self, x: torch.Tensor, mass: torch.Tensor) -> np.ndarray:
         """The projected mass rendering of particles x [N, 3] with masses [N], three views: uint8 [H, W, 3]."""
-        return self._row(x, mass, "mass")
+        return self.row(x, mass, "mass")
 
     def views(self, x: torch.Tensor, mass: torch.Tensor, F: Optional[torch.Tensor] = None) -> list[np.ndarray]:
         """One row of three views per kind of ``render`` (F is not drawn in 3D)."""
-        return [self._row(x, mass, k) for k in self.kinds]
+        return [self.row(x, mass, k) for k in self.kinds]
 
     def frame(self, x: torch.Tensor, mass: torch.Tensor, F: Optional[torch.Tensor] = None) -> np.ndarray:
         """An animation frame: the rows of ``render``, top to bottom."""
-        return _stack(self.views(x, mass, F))
+        return stack_rows(self.views(x, mass, F))
 
     def target_frame(self) -> np.ndarray:
         """The target points' projected density in the three views (the target's own colours)."""
-        return self._row(self.target_x, self.target_mass, "mass", "target ")
+        return self.row(self.target_x, self.target_mass, "mass", "target ")
 
     def final_vs_target(self, x: torch.Tensor, mass: torch.Tensor, F: Optional[torch.Tensor] = None) -> np.ndarray:
         """[H, W, 3] uint8: the result's rows above the target's row."""
-        rows = [self._row(x, mass, k, "result ") for k in self.kinds]
-        return _stack(rows + [self.target_frame()])
+        rows = [self.row(x, mass, k, "result ") for k in self.kinds]
+        return stack_rows(rows + [self.target_frame()])
 
     def turntable(self, x: torch.Tensor, mass: torch.Tensor, frames: int = TURNTABLE_FRAMES) -> list[np.ndarray]:
         """Lit-point pictures of x [N, 3] from ``frames`` angles around the up axis (elevation 20 degrees)."""
@@ -198,7 +198,7 @@ class PictureContext3D:
         }
 
 
-def _stack(rows: Sequence[np.ndarray]) -> np.ndarray:
+def stack_rows(rows: Sequence[np.ndarray]) -> np.ndarray:
     """Pictures uint8 [H_k, W_k, 3] top to bottom, padded on the right with the background to one width."""
     rows = list(rows)
     if len(rows) == 1:

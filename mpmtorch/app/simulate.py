@@ -3,6 +3,7 @@
     mpmtorch-simulate                                     # a disk relaxing (no controls) for sim.steps steps
     mpmtorch-simulate controls_from=outputs/morph         # replay a morph run's optimized controls
     mpmtorch-simulate set_F=[0.8,0,0.2,0.8]               # report Fig. 2: set F at step 0 and let the body relax
+    mpmtorch-simulate sim=small3d scene=box material=snow set_F=[0.9,0,0,0,1,0,0,0,1.1]   # the same in 3D
 
 Outputs in the run directory: initial.npz, final.npz, frames.npz (positions every logging.frames_every steps),
 animation.gif and animation_last.png, metrics.json (steps, dt, wall time, mass, momentum).

@@ -1,7 +1,11 @@
 # @package _global_
-# quality=final3d: a 3D preset (sets sim.dim=3: use it with a 3D scene and target, e.g. experiment=sphere_to_torus3d).
-# MEASURED
-# measured: PENDING
+# quality=final3d: 32^3 cells, 60 steps at CFL 0.5, 5 control times, 40 iterations (the target's own particles: IoU
+# 0.94); still improving at 40.
+# Measured on experiment=sphere_to_torus3d (logging=quiet, sim.threads=1; commit 8aab6f7) on the shared 2-core
+# machine at load ~7.5: 497 s per run (the optimization; 508.3 s the whole command), N = 6,272, 40 iterations
+# (max_iterations), peak RSS 961 MB; loss 1.447 -> 0.0468, IoU 0.744 (3D voxels), 18.0% of the
+# mass outside the torus, 10.2% of the grid mass on empty target nodes.
+# measured: loss=0.0468 iou=0.744 ejected=0.180 wall_s=497
 sim:
   dim: 3
   gravity: [0.0, 0.0, 0.0]
