@@ -99,6 +99,19 @@ def test_split_sphere_target_is_two_pieces_of_the_body_mass():
     assert int((tx[:, 0] < 0.5).sum()) == pytest.approx(int((tx[:, 0] > 0.5).sum()), rel=0.02)
 
 
+def test_scaled_body_target_in_3d_maps_the_particles_one_to_one():
+    cfg = _compose(["sim=small3d", "scene=sphere", "target=scaled_body", "target.scale=1.3",
+                    "target.offset=[0.0,0.05,0.0]", "loss=position"])
+    validate(cfg)
+    grid = build.make_grid(cfg.sim)
+    body = build.make_particles(cfg.scene, cfg.material, grid, torch.float64, 0)
+    tx, tm, region = build.make_target_points(cfg.target, grid, torch.float64, 0, body=body)
+    c = torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
+    assert torch.allclose(tx, c + 1.3 * (body.x - c) + torch.tensor([0.0, 0.05, 0.0], dtype=torch.float64))
+    assert torch.equal(tm, body.vol) and bool(region.contains(tx).all())
+    assert region.volume == pytest.approx(4 / 3 * np.pi * (1.3 * 0.18) ** 3)
+
+
 def test_cloud_target_from_a_point_cloud_file(tmp_path):
     g = np.stack(np.meshgrid(*[np.linspace(-1, 1, 21)] * 3, indexing="ij"), -1).reshape(-1, 3)
     path = tmp_path / "ball.xyz"

@@ -214,7 +214,7 @@ def make_target_points(target_cfg, grid: Grid, dtype: torch.dtype, seed: int,
     if x.shape[0] == 0:
         raise ValueError(f"target {target_cfg.region.shape!r} holds no lattice point at this resolution; make it "
                          f"larger or raise sim.n_cells")
-    mass = torch.full((x.shape[0],), dx ** grid.dim / target_cfg.ppc, dtype=dtype)
+    mass = torch.full((x.shape[0],), (dx * dx * dx if grid.dim == 3 else dx * dx) / target_cfg.ppc, dtype=dtype)
     if target_cfg.get("mass_from_image", False):
         ink = 1.0 - picture_colors(target_cfg.region, x).to(dtype).mean(1)
         mass = mass * ink.clamp_min(1e-3)
