@@ -66,6 +66,8 @@ export PATH="$CUDA_HOME/bin:$VENV/bin:$PATH"
 export TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}"
 export MPMTORCH_CUDA_EXTRA_INCLUDE="$SITE/nvidia/cu13/include"
 export MPMTORCH_CUDA=1
+# One CPU kernel level is enough here: this check is about the CUDA kernels (the CPU levels build in the CPU build).
+export MPMTORCH_CPU_LEVELS=baseline
 export MAX_JOBS="${MAX_JOBS:-$(nproc)}"
 [ -d "$MPMTORCH_CUDA_EXTRA_INCLUDE" ] || { echo "cuda_compile_check: $MPMTORCH_CUDA_EXTRA_INCLUDE missing" >&2; exit 1; }
 

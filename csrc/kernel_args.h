@@ -195,8 +195,10 @@ inline void check_material_inputs(const char* op, const at::Tensor& F, const at:
 }
 
 // The status of the failed op call on this thread (defined in csrc/ops.cpp), read by the ops layer through
-// torch.ops.mpmtorch.last_status() to raise a typed exception. Every op clears it on entry.
-Status& thread_status();
+// torch.ops.mpmtorch.last_status() to raise a typed exception. Every op clears it on entry. It is the one symbol the
+// CPU kernel libraries (mpmtorch/_cpu_<level>.so, built per instruction set and loaded after _C) take from _C, so it
+// keeps default visibility under -fvisibility=hidden.
+__attribute__((visibility("default"))) Status& thread_status();
 
 inline const char* status_argument_name(StatusArg a) {
   switch (a) {

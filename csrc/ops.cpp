@@ -1,16 +1,21 @@
 // The one schema block of mpmtorch: every op and its backward op. Backends register their implementations next to
 // their kernels (csrc/cpu/*.cpp, csrc/cuda/*.cpp) through the glue written once per op family (csrc/glue/). Autograd and fake (meta) kernels are registered in Python
 // (mpmtorch/ops/functions.py). Importing the extension module only loads these registrations; it exports no functions.
+// The CPU kernels live in their own libraries, one per instruction-set level (mpmtorch/_cpu_<level>.so), of which
+// mpmtorch/ops/extension.py loads one after this module.
 #include <Python.h>
 #include <torch/library.h>
 
+#include <string>
 #include <vector>
 
 #include "op_status.h"
 
 namespace mpmtorch {
 
-Status& thread_status() {
+// Exported (default visibility, as its declaration in csrc/kernel_args.h says): the CPU kernel libraries take it from
+// here, so every op reports through the one per-thread status.
+__attribute__((visibility("default"))) Status& thread_status() {
   static thread_local Status status;
   return status;
 }
@@ -22,6 +27,28 @@ namespace {
 std::vector<int64_t> last_status() {
   const Status& s = thread_status();
   return {static_cast<int64_t>(s.kind), static_cast<int64_t>(s.argument), s.index};
+}
+
+// The instruction-set levels of the CPU kernel libraries (setup.py builds one per level) that this CPU can run, from
+// the lowest: mpmtorch/ops/extension.py loads the highest one that was built. Asked of the compiler's CPU-feature
+// probe (cpuid, and the OS's support for the wider registers), not of the flags _C was compiled with.
+std::vector<std::string> cpu_levels() {
+  std::vector<std::string> levels{"baseline"};
+#if defined(__x86_64__)
+  __builtin_cpu_init();
+#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12
+  // The exact feature sets of -march=x86-64-v3 / -v4, which the libraries are compiled with.
+  const bool v3 = __builtin_cpu_supports("x86-64-v3"), v4 = __builtin_cpu_supports("x86-64-v4");
+#else
+  // Older compilers cannot name the levels: their defining features (every CPU with these has the rest of the level).
+  const bool v3 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2");
+  const bool v4 = v3 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+                  __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
+#endif
+  if (v3) levels.push_back("avx2");
+  if (v3 && v4) levels.push_back("avx512");
+#endif
+  return levels;
 }
 
 }  // namespace
@@ -38,6 +65,7 @@ TORCH_LIBRARY(mpmtorch, m) {
   // The status behind the last error an op of this library raised on this thread (no tensors: one kernel for all
   // backends).
   m.def("last_status() -> int[]", &mpmtorch::last_status);
+  m.def("cpu_levels() -> str[]", &mpmtorch::cpu_levels);
   // Grid arguments: origin (world units, one per axis), dx (node spacing), res (nodes per axis), order (2 quadratic,
   // 3 cubic B-spline).
   m.def(

@@ -7,6 +7,8 @@
 #  2. the wheel installs into a fresh venv beside the pinned torch, and there mpmtorch-morph and mpmtorch-simulate
 #     run at a tiny size and a slice of the tests passes, from a folder outside the repository (the configs and the
 #     extension ship inside the package);
+#     the wheel holds the CPU kernels of the default x86-64 levels (baseline, avx2), the baseline ones and _C use
+#     no AVX registers (tests/test_cpu_kernels.py), and the levels give bit-identical rollouts;
 #  3. under a mismatched torch (simulated: the running torch reports another version) `import mpmtorch` refuses with
 #     the one sentence that names both versions, before loading the extension.
 # Each step prints its running time. The wheel build is a full compile (about 1.5 min of a 2-core machine); the fresh
@@ -47,8 +49,14 @@ case "$(basename "$wheel")" in
   mpmtorch-*+torch${TORCH_PIN}.cpu-*.whl) ;;
   *) echo "check_installed_package: $(basename "$wheel") does not name its variant (+torch${TORCH_PIN}.cpu)" >&2; exit 1 ;;
 esac
-"$PY_HOST" -m zipfile -l "$wheel" | grep -q "mpmtorch/_build_info.py" ||
+"$PY_HOST" -m zipfile -l "$wheel" > "$tmp/wheel.txt"
+grep -q "mpmtorch/_build_info.py" "$tmp/wheel.txt" ||
   { echo "check_installed_package: $wheel lacks mpmtorch/_build_info.py" >&2; exit 1; }
+# Portable: the CPU kernels of the default x86-64 levels, chosen at import from the CPU's features.
+for level in baseline avx2; do
+  grep -q "mpmtorch/_cpu_${level}\." "$tmp/wheel.txt" ||
+    { echo "check_installed_package: $wheel lacks the ${level} CPU kernels (mpmtorch/_cpu_${level}*.so)" >&2; exit 1; }
+done
 step "python -m build made $(basename "$sdist") (backend, csrc/, configs) and $(basename "$wheel")"
 
 python3 -m venv "$tmp/venv"
@@ -72,7 +80,7 @@ step "mpmtorch-morph (quality=draft, 16 cells) and mpmtorch-simulate ran from th
 
 # A slice of the tests, copied out of the repository so that only the installed package can be imported.
 cp -r "$REPO/tests" "$REPO/README.md" "$tmp/run/"  # tests/test_sim_api.py runs the README's example
-"$PY" -m pytest -q -p no:cacheprovider tests/test_packaging.py tests/test_ops_bad_input.py tests/test_sim_api.py \
+"$PY" -m pytest -q -p no:cacheprovider tests/test_packaging.py tests/test_cpu_kernels.py tests/test_ops_bad_input.py tests/test_sim_api.py \
     > "$tmp/pytest.log" 2>&1 || { cat "$tmp/pytest.log"; exit 1; }
 step "tests from outside the repository: $(tail -n 1 "$tmp/pytest.log")"
 

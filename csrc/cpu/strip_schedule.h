@@ -22,6 +22,9 @@ namespace mpmtorch {
 struct StripSchedule {
   // Inputs below 2 * kBinChunk particles are binned on the calling thread.
   static constexpr int64_t kBinChunk = 4096;
+  // Phases of fewer particles scatter on the calling thread (a parallel region's wake-up and barrier cost several
+  // microseconds, more than scattering a few hundred particles).
+  static constexpr int64_t kSerialPhase = 1024;
 
   int64_t num_strips = 0;
   std::vector<int64_t> start;  // [num_strips + 1] offsets into order
@@ -74,13 +77,14 @@ struct StripSchedule {
     for (int64_t phase = 0; phase < 2; ++phase) {
       const int64_t count = (num_strips - phase + 1) / 2;  // strips 2k + phase, k in [0, count)
       if (count == 0) continue;
-      const int64_t tasks = std::min<int64_t>(at::get_num_threads(), count);
+      int64_t total = 0;
+      for (int64_t k = 0; k < count; ++k) total += start[2 * k + phase + 1] - start[2 * k + phase];
+      // A small phase runs on the calling thread: waking the other threads costs more than its work.
+      const int64_t tasks = total < kSerialPhase ? 1 : std::min<int64_t>(at::get_num_threads(), count);
       // Task t runs strips k in [bounds[t], bounds[t + 1]): the first k whose preceding particles reach t / tasks of
       // the phase's particles.
       bounds.assign(tasks + 1, count);
       bounds[0] = 0;
-      int64_t total = 0;
-      for (int64_t k = 0; k < count; ++k) total += start[2 * k + phase + 1] - start[2 * k + phase];
       int64_t before = 0, t = 1;
       for (int64_t k = 0; k < count && t < tasks; ++k) {
         while (t < tasks && before * tasks >= t * total) bounds[t++] = k;

@@ -44,16 +44,19 @@ def build_stamp() -> str:
 
 
 def machine_info(threads: Optional[int] = 1) -> dict:
-    """cpu, cores, torch, python, threads (the torch thread count the caller runs with), build, load_avg."""
+    """cpu, cores, torch, python, threads (the torch thread count the caller runs with), build, cpu_kernels (the
+    instruction-set level of the loaded CPU kernels), load_avg."""
+    from ..ops.extension import cpu_kernel_level
+
     return {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__,
             "python": platform.python_version(), "threads": threads if threads is not None else torch.get_num_threads(),
-            "build": build_stamp(), "load_avg": os.getloadavg()}
+            "build": build_stamp(), "cpu_kernels": cpu_kernel_level(), "load_avg": os.getloadavg()}
 
 
 def banner(info: dict, threads: str, load: bool = True) -> str:
     """One line naming the build and the machine; ``threads`` says how the caller set its threads."""
     text = (f"{info.get('build', '')}; machine: {info['cores']}-core CPU ({info['cpu']}), torch {info['torch']}, "
-            f"python {info['python']}, {threads}")
+            f"python {info['python']}, CPU kernels: {info.get('cpu_kernels') or 'in _C'}, {threads}")
     if load:
         text += f", load average at start {', '.join(f'{x:.1f}' for x in info.get('load_avg') or ())}"
     return text

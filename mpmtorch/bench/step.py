@@ -31,6 +31,7 @@ import torch
 from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
+from ..ops.extension import cpu_kernel_level
 from .meters import SavedBytes, median_ms
 from .scenes import disk_particles
 
@@ -100,7 +101,7 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
                     "forward_ms": fwd / steps, "forward_backward_ms": fb / steps,
                     "forward_total_ms": fwd, "forward_backward_total_ms": fb,
                     "forward_cpu_ms": fwd_cpu / steps, "forward_backward_cpu_ms": fb_cpu / steps,
-                    "peak_mem_mb": saved.nbytes / 1e6, "repeats": repeats,
+                    "peak_mem_mb": saved.nbytes / 1e6, "repeats": repeats, "cpu_kernels": cpu_kernel_level(),
                 })
     finally:
         torch.set_num_threads(old_threads)

@@ -4,10 +4,15 @@ The extension is tied to the torch release (and CPU/CUDA variant) it was compile
 fails with an undefined symbol or a missing library. setup.py records what it compiled against in
 ``mpmtorch/_build_info.py``; ``load`` compares that with the running torch first and refuses a mismatch with one
 sentence naming both and the rebuild command, without loading ``_C``.
+
+The CPU kernels are not in ``_C``: setup.py builds them once per instruction-set level into
+``mpmtorch/_cpu_<level>.so`` (baseline and avx2 by default; avx512 and native on request), and ``load`` loads the highest
+level the running CPU supports, or the one ``MPMTORCH_CPU_KERNELS=<level>`` names. ``cpu_kernel_level()`` says which.
 """
 
 from __future__ import annotations
 
+import glob
 import os
 import re
 import sys
@@ -20,12 +25,20 @@ BUILD_HINT = (
 
 _loaded = False
 _error: Exception | None = None
+_cpu_level: str | None = None
+
+# The CPU kernel levels from the lowest; each runs on every CPU that runs the ones after it.
+CPU_LEVEL_ORDER = ("baseline", "avx2", "avx512")
 
 _VERSION = re.compile(r"^\s*v?(\d+(?:\.\d+)*)([^+\s]*)(?:\+(\S+))?\s*$")
 
 
 class TorchMismatchError(ImportError):
     """The compiled extension was built against another torch than the one running."""
+
+
+class CpuKernelsError(ImportError):
+    """No CPU kernel library of this build can be loaded on this CPU (or the one MPMTORCH_CPU_KERNELS names)."""
 
 
 def _public(version: str) -> tuple[tuple[int, ...], str]:
@@ -92,6 +105,90 @@ def _check_build_info() -> None:
         raise TorchMismatchError(reason)
 
 
+def choose_cpu_level(built: tuple, supported: list, requested: str | None, native_cpu: str | None,
+                     this_cpu: str) -> str:
+    """The CPU kernel library to load: ``requested`` (MPMTORCH_CPU_KERNELS) if given, else `native` where it was built
+    for this CPU model, else the highest built level this CPU supports. Raises ImportError with a sentence when the
+    choice is impossible."""
+    def runs_here(level: str) -> bool:
+        return this_cpu == native_cpu if level == "native" else level in supported
+
+    if requested:
+        if requested not in built:
+            raise CpuKernelsError(f"mpmtorch: MPMTORCH_CPU_KERNELS={requested} names a CPU kernel level this build does "
+                              f"not have (built: {', '.join(built)}); unset it or pick one of those.")
+        if not runs_here(requested):
+            where = f"the build machine's CPU ({native_cpu})" if requested == "native" else f"CPUs with {requested}"
+            raise CpuKernelsError(f"mpmtorch: MPMTORCH_CPU_KERNELS={requested} picks kernels for {where}, which this CPU "
+                              f"({this_cpu}; levels: {', '.join(supported)}) cannot run; unset it to take the highest "
+                              "level it supports.")
+        return requested
+    if "native" in built and runs_here("native"):
+        return "native"
+    usable = [level for level in CPU_LEVEL_ORDER if level in built and runs_here(level)]
+    if not usable:
+        raise CpuKernelsError(f"mpmtorch: none of this build's CPU kernel levels ({', '.join(built)}"
+                          f"{f' for {native_cpu}' if 'native' in built else ''}) runs on this CPU ({this_cpu}; levels: "
+                          f"{', '.join(supported)}); rebuild it with {rebuild_command()} (the default builds the "
+                          "portable levels baseline and avx2).")
+    return usable[-1]
+
+
+def this_cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
+def _import_core() -> None:
+    """Import _C into the global symbol scope: the CPU kernel libraries take thread_status() from it."""
+    flags = sys.getdlopenflags()
+    sys.setdlopenflags(flags | os.RTLD_GLOBAL)
+    try:
+        from .. import _C  # noqa: F401  (registers the schema, the autograd and the CUDA kernels)
+    finally:
+        sys.setdlopenflags(flags)
+
+
+def _load_cpu_kernels() -> str | None:
+    """Load the CPU kernel library of the chosen level; None for a build whose CPU kernels are inside _C."""
+    import torch
+
+    try:
+        from .. import _build_info
+    except ImportError:
+        return None
+    built = tuple(getattr(_build_info, "CPU_LEVELS", ()))
+    if not built:
+        return None
+    level = choose_cpu_level(built, list(torch.ops.mpmtorch.cpu_levels()), os.environ.get("MPMTORCH_CPU_KERNELS"),
+                             getattr(_build_info, "NATIVE_CPU", None), this_cpu_model())
+    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    paths = sorted(glob.glob(os.path.join(package, f"_cpu_{level}.*so")) + glob.glob(os.path.join(package, f"_cpu_{level}.pyd")))
+    if not paths:
+        raise CpuKernelsError(f"mpmtorch: the CPU kernel library _cpu_{level} that this build records is missing from "
+                          f"{package}; rebuild it with {rebuild_command()}.")
+    try:
+        torch.ops.load_library(paths[0])
+    except OSError as exc:
+        raise CpuKernelsError(f"mpmtorch: the CPU kernel library {paths[0]} could not be loaded ({exc}); rebuild it with "
+                          f"{rebuild_command()}.") from exc
+    return level
+
+
+def cpu_kernel_level() -> str | None:
+    """The instruction-set level of the loaded CPU kernels ('baseline', 'avx2', 'avx512' or 'native'); None before
+    loading or for a build that has them inside _C."""
+    return _cpu_level
+
+
 def load() -> bool:
     """Import mpmtorch._C (which registers the ops). Returns False only if MPMTORCH_BACKEND=reference allows it."""
     global _loaded, _error
@@ -106,12 +203,16 @@ def load() -> bool:
         if os.environ.get("MPMTORCH_BACKEND", "").lower() == "reference":
             return False
         raise
+    global _cpu_level
     try:
-        from .. import _C  # noqa: F401  (registers torch.ops.mpmtorch.*)
+        _import_core()
+        _cpu_level = _load_cpu_kernels()
     except ImportError as exc:
         _error = exc
         if os.environ.get("MPMTORCH_BACKEND", "").lower() == "reference":
             return False
+        if isinstance(exc, CpuKernelsError):
+            raise
         raise ImportError(f"mpmtorch: the compiled extension mpmtorch._C could not be loaded ({exc}). {BUILD_HINT}") from exc
     _loaded = True
     return True
@@ -123,7 +224,7 @@ def available() -> bool:
 
 def require(op: str) -> None:
     if not _loaded:
-        hint = "" if isinstance(_error, TorchMismatchError) else f" {BUILD_HINT}"
+        hint = "" if isinstance(_error, (TorchMismatchError, CpuKernelsError)) else f" {BUILD_HINT}"
         raise RuntimeError(
             f"{op}: backend='compiled' needs the compiled extension, which is not loaded ({_error}).{hint}"
         )
