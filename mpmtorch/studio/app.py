@@ -22,7 +22,7 @@ import time
 from typing import Optional
 
 from . import playground as pgmod
-from . import runs, uploads, views
+from . import compare, downloads, runs, uploads, views
 
 STATIC_JS = os.path.join(os.path.dirname(__file__), "static", "studio.js")
 POLL_S = 0.5
@@ -102,7 +102,8 @@ class MorphPanel:
         self.replay_key = None
         self.replayed_at = 0.0
         self.fields: dict = {}
-        with ui.row().classes("w-full no-wrap items-start gap-4"):
+        self.root = ui.row().classes("w-full no-wrap items-start gap-4")
+        with self.root:
             with ui.column().classes("w-[30rem] gap-1"):
                 self._form()
             with ui.column().classes("grow gap-1"):
@@ -279,6 +280,9 @@ class MorphPanel:
                                f"Resume continues from the last checkpoint"
 
     async def poll(self):
+        names = runs.list_runs(self.outputs)
+        if names != self.runs_select.options:  # a run started here or elsewhere wrote its config
+            self.refresh_runs()
         d = self.viewing
         if d is None:
             return
@@ -341,8 +345,10 @@ class MorphPanel:
         self._current_rgb = rgb
 
     def refresh_runs(self):
-        self.runs_select.options = runs.list_runs(self.outputs)
-        self.runs_select.update()
+        names = runs.list_runs(self.outputs)
+        for w in (self.runs_select, *self.cmp_select):
+            w.options = names
+            w.update()
 
     async def open_run(self):
         name = self.runs_select.value
@@ -354,24 +360,96 @@ class MorphPanel:
         self.replay_key = None
         await self.poll()
 
-    def download(self, what: str):
+    async def download(self, kind: str):
+        """One download of the run in the viewer, in the rendering and overlay shown (see downloads.py): the current
+        frame as PNG, or the whole replay as GIF, MP4, a zip of PNG frames or a zip of point clouds. Works alike for
+        a finished, a running and a stopped run: all three have a replay."""
+        from nicegui import run, ui
+
+        rp = self.replay
+        if self.viewing is None or rp is None:
+            self.error("no run to download from yet: start one or open an earlier run")
+            return
+        name = os.path.basename(self.viewing)
+        if kind == "png":
+            ui.download.content(views.png_bytes(self._current_rgb), f"{name}_frame.png", "image/png")
+            return
+        mode, overlay = self.mode.value, bool(self.overlay.value)
+        ui.notify(f"preparing the {kind} of {name} ({len(rp)} frames, {rp.source})")
+        try:
+            filename, data = await run.io_bound(downloads.make, kind, rp, name, mode, overlay, rp.fps)
+        except (RuntimeError, ValueError, OSError) as exc:
+            self.error(f"{kind} download: {exc}")
+            return
+        with self.root:
+            ui.download.content(data, filename, downloads.MEDIA_TYPES[kind])
+
+    # ------------------------------------------------------------------------ compare
+
+    def _compare_view(self):
         from nicegui import ui
 
-        if self.viewing is None:
-            self.error("no run to download from yet")
+        ui.separator().classes("my-2")
+        ui.label("compare two runs: the same time, rendering and overlay").classes("text-sm font-bold")
+        with ui.row().classes("items-center gap-2"):
+            names = runs.list_runs(self.outputs)
+            self.cmp_select = [ui.select(names, label=f"run {side}").classes("w-56").props(
+                f"data-testid=compare-{side.lower()}") for side in ("A", "B")]
+            ui.button("compare", on_click=self.compare).props("dense outline data-testid=compare")
+        self.cmp_replays: list = []
+        self.cmp_names: list = []
+        self.cmp_frames, self.cmp_labels = [], []
+        with ui.row().classes("gap-4 no-wrap"):
+            for side in ("A", "B"):
+                with ui.column().classes("items-center gap-0"):
+                    self.cmp_labels.append(ui.label(f"run {side}").classes("text-xs"))
+                    self.cmp_frames.append(ui.image().classes("w-[320px] h-[320px]").props(
+                        f"data-testid=compare-frame-{side.lower()} no-transition"))
+        with ui.row().classes("items-center gap-2"):
+            self.cmp_slider = ui.slider(min=0, max=1, step=0.001, value=0, on_change=lambda _: self.show_compare()) \
+                .classes("w-[560px]").props("data-testid=compare-scrub")
+            self.cmp_time = ui.label("t = –").classes("text-xs").props("data-testid=compare-time")
+        self.cmp_table = ui.table(
+            columns=[{"name": "side", "label": "", "field": "side"}] +
+                    [{"name": k, "label": h, "field": k} for k, h in compare.COLUMNS],
+            rows=[], row_key="side").props("dense flat data-testid=compare-table").classes("w-[660px]")
+
+    async def compare(self):
+        from nicegui import run
+
+        dirs = [compare.run_directory(self.outputs, w.value) for w in self.cmp_select]
+        if None in dirs:
+            self.error("compare: pick two earlier runs (run A and run B) from the outputs folder")
             return
-        if what == "png":
-            if self.replay is None:
-                self.error("no frame to download yet")
+        replays = []
+        for d in dirs:
+            try:
+                replays.append(await run.io_bound(views.replay, d))
+            except Exception as exc:  # a run directory from elsewhere may be anything: report, keep serving
+                self.error(f"compare: cannot replay {os.path.basename(d)}: {type(exc).__name__}: {exc}")
                 return
-            ui.download.content(views.png_bytes(self._current_rgb), f"{os.path.basename(self.viewing)}_frame.png")
+        self.error("")
+        self.cmp_replays, self.cmp_names = replays, [os.path.basename(d) for d in dirs]
+        T = compare.shared_duration(replays)
+        self.cmp_slider.props(f"max={T if T > 0 else 1} step={T / 200 if T > 0 else 0.01}")
+        self.cmp_slider.value = T
+        rows = compare.table_rows([compare.summary(d) for d in dirs])
+        for side, row in zip(("A", "B"), rows):
+            row["side"] = side
+        self.cmp_table.rows = rows
+        self.cmp_table.update()
+        self.show_compare()
+
+    def show_compare(self):
+        if not self.cmp_replays:
             return
-        name = {"gif": "animation.gif", "npz": "final.npz"}[what]
-        rel = os.path.relpath(os.path.join(self.viewing, name), self.outputs)
-        if runs.safe_path(self.outputs, *rel.split(os.sep)) is None:
-            self.error(f"{name} is not there yet (the run writes it when it finishes)")
-            return
-        ui.download.from_url(f"/studio/files/{rel.replace(os.sep, '/')}", name)
+        t = float(self.cmp_slider.value or 0.0)
+        self.cmp_time.text = f"t = {t:.4f} s of simulated time"
+        for side, name, rp, img, label in zip(("A", "B"), self.cmp_names, self.cmp_replays, self.cmp_frames,
+                                              self.cmp_labels):
+            i = rp.index_at(t)
+            img.set_source(views.data_url(rp.frame(i, self.mode.value, self.overlay.value)))
+            label.text = f"run {side}, {name}: step {rp.steps[i]} of {rp.steps[-1]} ({rp.source})"
 
     # ------------------------------------------------------------------------ viewer
 
@@ -382,7 +460,8 @@ class MorphPanel:
             self.mode = ui.toggle(list(views.MODES), value="mass",
                                   on_change=lambda _: (self.show_frame(), self.refresh_preview())).props(
                 "data-testid=mode")
-            self.overlay = ui.checkbox("target overlay", value=True, on_change=lambda _: self.show_frame())
+            self.overlay = ui.checkbox("target overlay", value=True,
+                                       on_change=lambda _: (self.show_frame(), self.show_compare()))
         with ui.row().classes("gap-4 no-wrap"):
             with ui.column().classes("items-center gap-0"):
                 ui.label("set-up: initial body, target outline").classes("text-xs")
@@ -392,10 +471,12 @@ class MorphPanel:
                 self.frame = ui.image().classes("w-[320px] h-[320px]").props("data-testid=frame no-transition")
                 self.slider = ui.slider(min=0, max=1, value=0, on_change=lambda _: self.show_frame()).classes(
                     "w-[320px]").props("data-testid=scrub")
-        with ui.row().classes("gap-2"):
-            ui.button("GIF", on_click=lambda: self.download("gif")).props("dense outline icon=download")
-            ui.button("PNG", on_click=lambda: self.download("png")).props("dense outline icon=download")
-            ui.button("npz", on_click=lambda: self.download("npz")).props("dense outline icon=download")
+        with ui.row().classes("gap-2 items-center"):
+            ui.label("download (as shown):").classes("text-xs")
+            for kind, text in (("gif", "GIF"), ("mp4", "MP4"), ("png", "PNG frame"), ("frames", "PNG frames"),
+                               ("points", "point clouds")):
+                ui.button(text, on_click=lambda _, k=kind: self.download(k)).props(
+                    f"dense outline icon=download data-testid=dl-{kind}")
         self.chart = ui.echart({
             "animation": False, "grid": {"left": 60, "right": 20, "top": 30, "bottom": 30},
             "title": {"text": "loss per iteration", "textStyle": {"fontSize": 12}},
@@ -403,13 +484,19 @@ class MorphPanel:
             "yAxis": {"type": "log", "name": "loss"},
             "series": [{"type": "line", "data": [], "showSymbol": True}],
         }).classes("w-[660px] h-56").props("data-testid=loss-chart")
+        self._compare_view()
 
 
 # ---------------------------------------------------------------------------------------------------- Playground
 
 
 class PlaygroundPanel:
-    """One client's playground: a Playground simulation, a canvas the browser draws on, sliders and buttons."""
+    """One client's playground: a Playground simulation, a canvas the browser draws on, sliders and buttons.
+
+    The pointer does what the tool says: "pull" holds a gravity well at it, "draw" paints a blob of the chosen
+    material along a press-and-drag (added on release), "drop" puts the chosen built-in shape at a click."""
+
+    TOOLS = ("pull", "draw", "drop")
 
     def __init__(self):
         from nicegui import ui
@@ -420,18 +507,42 @@ class PlaygroundPanel:
         self.alive = True
         self.energy = False
         self.task = None
+        self.tool = "pull"
+        self.stroke: list = []
+        self.new_material = "elastic"
+        self.drop_name = "disk"
+        self.brush = pgmod.DEFAULT_BRUSH
         p = self.pg.params
         with ui.row().classes("no-wrap items-start gap-4"):
-            self.canvas = ui.element("canvas").props(f"width={CANVAS_PX} height={CANVAS_PX}").style(
-                f"width:{CANVAS_PX}px;height:{CANVAS_PX}px;border:1px solid #888;touch-action:none;cursor:crosshair")
-            self.canvas.props("data-testid=playground")
-            for ev in ("pointerdown", "pointermove"):
-                self.canvas.on(ev, self.pointer, ["offsetX", "offsetY", "buttons"],
-                               throttle=0.02 if ev == "pointermove" else 0.0)
-            for ev in ("pointerup", "pointerleave", "pointercancel"):
-                self.canvas.on(ev, self.release, [])
+            with ui.column().classes("gap-1"):
+                self.canvas = ui.element("canvas").props(f"width={CANVAS_PX} height={CANVAS_PX}").style(
+                    f"width:{CANVAS_PX}px;height:{CANVAS_PX}px;border:1px solid #888;touch-action:none;"
+                    f"cursor:crosshair")
+                self.canvas.props("data-testid=playground")
+                args = ["offsetX", "offsetY", "buttons"]
+                self.canvas.on("pointerdown", lambda e: self.pointer(e, down=True), args)
+                self.canvas.on("pointermove", lambda e: self.pointer(e, down=False), args, throttle=0.02)
+                for ev in ("pointerup", "pointerleave", "pointercancel"):
+                    self.canvas.on(ev, self.release, [])
+                with ui.row().classes("items-center gap-2"):
+                    ui.label("pointer:").classes("text-xs")
+                    self.tool_toggle = ui.toggle(list(self.TOOLS), value="pull", on_change=lambda e: self.set_tool(
+                        e.value)).props("dense data-testid=pg-tool")
+                    ui.select(list(pgmod.MATERIALS), value="elastic", label="new body",
+                              on_change=lambda e: setattr(self, "new_material", e.value)).classes("w-28").props(
+                        "dense data-testid=pg-new-material")
+                    ui.select(list(pgmod.DROP_SHAPES), value="disk", label="drop shape",
+                              on_change=lambda e: setattr(self, "drop_name", e.value)).classes("w-28").props(
+                        "dense data-testid=pg-drop-shape")
+                with ui.row().classes("items-center gap-2 w-full"):
+                    ui.label("brush radius").classes("text-xs")
+                    ui.slider(min=pgmod.BRUSH_RADIUS[0], max=pgmod.BRUSH_RADIUS[1], step=0.005, value=self.brush,
+                              on_change=lambda e: self.set_brush(e.value)).props(
+                        "dense label data-testid=pg-brush").classes("w-64")
+                self.pg_message = ui.label("").classes("text-sm").props("data-testid=pg-message")
             with ui.column().classes("w-80 gap-1"):
-                ui.label("press and hold on the box: a gravity well pulls the bodies to the pointer").classes("text-xs")
+                ui.label("pull: press and hold on the box, a gravity well pulls the bodies to the pointer").classes(
+                    "text-xs")
                 self._slider("well", "well strength (units/s²)", 0, 300, 5, p.well)
                 self._slider("E", "Young's modulus E", 50, 5000, 50, p.E)
                 self._slider("nu", "Poisson ratio ν", 0.0, 0.45, 0.01, p.nu)
@@ -439,9 +550,11 @@ class PlaygroundPanel:
                 self._slider("dt", "dt (s)", 5e-5, 1.5e-3, 5e-5, p.dt)
                 self._slider("substeps", "substeps per frame", 1, 30, 1, p.substeps)
                 self.dt_label = ui.label("").classes("text-xs").props("data-testid=dt-guard")
+                self.body_selects = []
                 for b, (kind, _) in enumerate(pgmod.BODIES):
-                    ui.select(list(pgmod.MATERIALS), value=kind, label=f"body {b + 1}",
-                              on_change=lambda e, b=b: self.material(b, e.value)).classes("w-40").props("dense")
+                    self.body_selects.append(ui.select(list(pgmod.MATERIALS), value=kind, label=f"body {b + 1}",
+                                                       on_change=lambda e, b=b: self.material(b, e.value)).classes(
+                        "w-40").props("dense"))
                 with ui.row().classes("gap-2"):
                     self.pause_btn = ui.button("pause", on_click=self.toggle_pause).props("dense data-testid=pause")
                     ui.button("step", on_click=self.step).props("dense outline data-testid=step")
@@ -469,15 +582,75 @@ class PlaygroundPanel:
     def material(self, body, kind):
         self.pg.set_material(body, kind)
 
-    def pointer(self, e):
-        a = e.args
-        if not a.get("buttons"):
-            self.pg.well = None
-            return
-        self.pg.well = (float(a["offsetX"]) / CANVAS_PX, 1.0 - float(a["offsetY"]) / CANVAS_PX)
+    def say(self, text: str, bad: bool = False):
+        from nicegui import ui
 
-    def release(self, _=None):
+        self.pg_message.text = text
+        self.pg_message.classes(replace="text-sm " + ("text-red-700" if bad else "text-green-800"))
+        if bad:
+            ui.notify(text, type="negative")
+
+    def _tool_js(self):
+        from nicegui import ui
+
+        ui.run_javascript(f"mpmStudio.setTool('{self.canvas.html_id}','{self.tool}',"
+                          f"{self.brush * CANVAS_PX:.2f})")
+
+    def set_tool(self, tool):
+        if tool in self.TOOLS:
+            self.tool, self.stroke = tool, []
+            self.pg.well = None
+            self._tool_js()
+
+    def set_brush(self, radius):
+        try:
+            r = float(radius)
+        except (TypeError, ValueError):
+            return
+        if pgmod.BRUSH_RADIUS[0] <= r <= pgmod.BRUSH_RADIUS[1]:
+            self.brush = r
+            self._tool_js()
+
+    @staticmethod
+    def _world(a) -> Optional[tuple]:
+        """The pointer in world units (y up), or None when the event's numbers are not finite numbers."""
+        try:
+            x, y = float(a["offsetX"]) / CANVAS_PX, 1.0 - float(a["offsetY"]) / CANVAS_PX
+        except (KeyError, TypeError, ValueError):
+            return None
+        return (x, y) if (x == x and y == y and abs(x) < 1e6 and abs(y) < 1e6) else None
+
+    async def pointer(self, e, down: bool):
+        a = e.args if isinstance(e.args, dict) else {}
+        at = self._world(a)
+        pressed = bool(a.get("buttons"))
+        if self.tool == "pull":
+            self.pg.well = at if pressed else None
+        elif self.tool == "draw":
+            if at is not None and (down or (pressed and self.stroke)):
+                if down:
+                    self.stroke = []
+                if len(self.stroke) < 10 * pgmod.MAX_STROKE_POINTS:
+                    self.stroke.append(at)
+        elif self.tool == "drop" and down and at is not None:
+            await self.add(lambda: pgmod.drop_shape(self.drop_name, at), f"a {self.drop_name}")
+
+    async def release(self, _=None):
         self.pg.well = None
+        if self.tool == "draw" and self.stroke:
+            points, self.stroke = self.stroke, []
+            await self.add(lambda: pgmod.stroke_shape(points, self.brush), "a drawn blob")
+
+    async def add(self, make_shape, what: str):
+        """Add a body (off the event loop: it waits for the frame being computed); refusals go on the page."""
+        kind = self.new_material
+        try:
+            n = await asyncio.to_thread(lambda: self.pg.add_body(kind, make_shape()))
+        except ValueError as exc:
+            self.say(f"refused: {exc}", bad=True)
+            return
+        self.say(f"added {what} of {kind}: {n:,} particles, {self.pg.n:,} of {pgmod.PARTICLE_BUDGET:,} in the "
+                 f"scene")
 
     def toggle_pause(self):
         self.paused = not self.paused
@@ -488,11 +661,17 @@ class PlaygroundPanel:
         self.draw()
 
     def reset(self):
+        """The default scene: the three bodies in their default materials; drawn and dropped bodies go."""
         self.pg.reset()
+        for select, (kind, _) in zip(self.body_selects, pgmod.BODIES):
+            select.value = kind
+        self.say("")
         self.draw()
 
     def set_visible(self, v: bool):
         self.visible = v
+        if v:
+            self._tool_js()
 
     def update_stats(self):
         p = self.pg.params
@@ -502,8 +681,9 @@ class PlaygroundPanel:
                               f"{'within' if ok else 'ABOVE'} it")
         self.dt_label.classes(replace="text-xs " + ("text-green-800" if ok else "text-red-700 font-bold"))
         cx, cy = self.pg.center_of_mass()
-        self.stats.text = (f"{self.pg.n} particles, {p.substeps} substeps/frame, {self.pg.step_time_s * 1e3:.1f} ms "
-                           f"per frame on the server, step {self.pg.steps}, centre of mass ({cx:.3f}, {cy:.3f})")
+        self.stats.text = (f"{self.pg.n} particles (budget {pgmod.PARTICLE_BUDGET:,}) in {len(self.pg.body_kind)} "
+                           f"bodies, {p.substeps} substeps/frame, {self.pg.step_time_s * 1e3:.1f} ms per frame on the "
+                           f"server, step {self.pg.steps}, centre of mass ({cx:.3f}, {cy:.3f})")
 
     def draw(self):
         from nicegui import ui
@@ -525,7 +705,16 @@ class PlaygroundPanel:
         while self.alive:
             t0 = time.perf_counter()
             if self.visible and not self.paused:
-                await asyncio.to_thread(self.pg.advance)
+                try:
+                    await asyncio.to_thread(self.pg.advance)
+                except Exception as exc:  # never let the loop die: say so on the page and pause until a reset
+                    if not self.alive:
+                        break
+                    with self.canvas:
+                        self.paused = True
+                        self.pause_btn.text = "run"
+                        self.say(f"the simulation stopped: {type(exc).__name__}: {exc}; press reset", bad=True)
+                    continue
                 if not self.alive:
                     break
                 try:

@@ -243,10 +243,11 @@ def read_progress(directory: str) -> dict:
     """Progress of a run directory from what the CLI writes: the per-iteration checkpoints (solver history, written
     atomically after every iteration) and, once finished, metrics.json.
 
-    Returns {"losses": [float], "iteration": int, "stages": int, "done": bool, "metrics": dict | None}."""
+    Returns {"losses": [float], "iteration": int, "stages": int, "done": bool, "metrics": dict | None,
+    "wall_time_s": the iterations' summed wall time in the checkpoints (s), None without one}."""
     import json
 
-    losses, iteration, stages = [], 0, 0
+    losses, iteration, stages, wall = [], 0, 0, None
     k = 1
     while True:
         path = os.path.join(directory, f"{CHECKPOINT_PREFIX}{k}.pt")
@@ -258,6 +259,7 @@ def read_progress(directory: str) -> dict:
         except Exception:  # being replaced at this instant or not a checkpoint: try again next poll
             break
         losses.extend(float(h["loss"]) for h in history)
+        wall = (wall or 0.0) + sum(float(h.get("wall_time", 0.0)) for h in history)
         iteration += int(data["solver"]["iteration"])
         stages = k
         k += 1
@@ -270,7 +272,7 @@ def read_progress(directory: str) -> dict:
         except (OSError, ValueError):
             metrics = None
     return {"losses": losses, "iteration": iteration, "stages": stages, "done": metrics is not None,
-            "metrics": metrics}
+            "metrics": metrics, "wall_time_s": wall}
 
 
 def list_runs(outputs: str) -> list[str]:

@@ -8,6 +8,7 @@ density), "points" (one dot per particle), "ellipses" (each particle as the elli
 from __future__ import annotations
 
 import base64
+import bisect
 import io
 import os
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from omegaconf import OmegaConf
 from ..app import build
 from ..app.outputs import cast_floating, load_controls
 from ..control.controls import Control
+from ..physics.particles import State
 from ..pictures import render
 from ..shapes.pointcloud_io import load_particles
 from ..shapes.primitives import rasterize
@@ -145,16 +147,32 @@ def latest_controls(directory: str, dtype: torch.dtype) -> Optional[tuple[str, C
 
 @dataclass
 class Replay:
-    """The frames of one run: positions and F every ``frames_every`` steps of the controls' forward rollout."""
+    """The frames of one run: positions and F every ``frames_every`` steps of the controls' forward rollout, the
+    rollout's last state (x, v, C, F, plastic), its time step ``dt`` (s) and the run's animation rate."""
 
     scene: Scene
     steps: list
     x: list
     F: list
     source: str
+    dt: float = 0.0
+    final: Optional[State] = None
+    fps: float = 10.0  # the run's logging.fps: what its animations play at
 
     def __len__(self) -> int:
         return len(self.x)
+
+    @property
+    def duration(self) -> float:
+        """Simulated seconds of the replay: its last recorded step times dt."""
+        return self.steps[-1] * self.dt
+
+    def index_at(self, t: float) -> int:
+        """The frame showing simulated time ``t`` (s): the last one recorded at or before it, clamped to the run."""
+        if not self.dt > 0:
+            return 0
+        step = float(t) / self.dt + 1e-6  # a frame recorded exactly at t counts as at or before it
+        return max(0, bisect.bisect_right(self.steps, step) - 1)
 
     def frame(self, i: int, mode: str = "mass", overlay: bool = True, px: int = VIEW_PX) -> np.ndarray:
         i = max(0, min(int(i), len(self.x) - 1))
@@ -195,5 +213,6 @@ def replay(directory: str) -> Replay:
             Fs.append(state.F.detach().clone())
 
     with torch.no_grad():
-        sim.rollout(scene.particles, steps, controls, on_step=on_step)
-    return Replay(scene, rec_steps, xs, Fs, found[0] if found else "no controls yet (the initial state)")
+        r = sim.rollout(scene.particles, steps, controls, on_step=on_step)
+    return Replay(scene, rec_steps, xs, Fs, found[0] if found else "no controls yet (the initial state)",
+                  float(sim.dt), r.final.detach(), float(cfg.logging.fps))
