@@ -2,7 +2,7 @@
 
     python3 scripts/bench_studio.py                 # starts a studio on a free port, measures 10 s, stops it
     python3 scripts/bench_studio.py --url http://127.0.0.1:8080 --seconds 20
-    python3 scripts/bench_studio.py --screenshots docs/studio   # also: a draft disk -> star morph, both tabs shot
+    python3 scripts/bench_studio.py --screenshots docs/studio   # also: screenshots of both tabs for the README
 
 Opens the Playground tab in headless Chromium (Debian's /usr/bin/chromium through Playwright), lets it warm up,
 then counts the frames the page draws (``mpmStudio.frames``, incremented once per canvas redraw) over the window,
@@ -52,24 +52,68 @@ def measure(page, seconds: float) -> float:
     return (page.evaluate("mpmStudio.frames") - f0) / (time.perf_counter() - t0)
 
 
-def morph_screenshots(page, folder: str) -> None:
-    """A draft disk -> star morph started from the page; the finished run in mass and in F-ellipse rendering."""
-    os.makedirs(folder, exist_ok=True)
-    page.get_by_test_id("preview").wait_for(timeout=30000)
-    page.locator('input[data-testid="run-name"]').fill("disk_to_star")
+def _draft_morph(page, name: str, target: str) -> None:
+    """A draft disk -> ``target`` morph started from the page, waited for."""
+    page.locator('input[data-testid="run-name"]').fill(name)
     page.get_by_test_id("sel-target").click()
-    page.get_by_role("option", name="star", exact=True).click()
+    page.get_by_role("option", name=target, exact=True).click()
     page.get_by_test_id("preset-draft").click()
     page.wait_for_timeout(1500)
     page.get_by_test_id("start").click()
     page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('finished')",
                            timeout=300000)
     page.wait_for_timeout(2500)
+
+
+def morph_screenshots(page, folder: str) -> None:
+    """Draft disk -> ring and disk -> star morphs started from the page: the finished star run in mass and in
+    F-ellipse rendering, then the two runs compared side by side halfway through."""
+    os.makedirs(folder, exist_ok=True)
+    page.get_by_test_id("preview").wait_for(timeout=30000)
+    _draft_morph(page, "disk_to_ring", "ring")
+    _draft_morph(page, "disk_to_star", "star")
     page.get_by_test_id("scrub").scroll_into_view_if_needed()
     page.screenshot(path=os.path.join(folder, "morph.png"))
     page.get_by_test_id("mode").get_by_text("ellipses").click()
     page.wait_for_timeout(1500)
     page.get_by_test_id("frame").screenshot(path=os.path.join(folder, "morph_ellipses.png"))
+    page.get_by_test_id("mode").get_by_text("mass").click()
+    for side, run in (("a", "disk_to_ring"), ("b", "disk_to_star")):
+        page.get_by_test_id(f"compare-{side}").click()
+        page.get_by_role("option", name=run, exact=True).click()
+    page.get_by_test_id("compare").click()
+    page.wait_for_function("() => document.querySelector('img[data-testid=compare-frame-b]')?.naturalWidth > 0",
+                           timeout=60000)
+    page.get_by_test_id("compare-scrub").scroll_into_view_if_needed()
+    box = page.get_by_test_id("compare-scrub").bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.wait_for_timeout(2000)
+    page.get_by_test_id("compare-table").scroll_into_view_if_needed()
+    page.screenshot(path=os.path.join(folder, "compare.png"), full_page=False)
+
+
+def playground_draw_screenshot(page, folder: str) -> None:
+    """A snow blob painted along the top of the box and a fluid star dropped beside it, a moment after."""
+    box = page.get_by_test_id("playground").bounding_box()
+    at = lambda x, y: (box["x"] + x * box["width"], box["y"] + (1 - y) * box["height"])  # noqa: E731
+    page.get_by_test_id("pg-tool").get_by_text("draw").click()
+    page.get_by_test_id("pg-new-material").click()
+    page.get_by_role("option", name="snow", exact=True).click()
+    page.mouse.move(*at(0.15, 0.88))
+    page.mouse.down()
+    for i in range(1, 26):
+        page.mouse.move(*at(0.15 + 0.016 * i, 0.88 - 0.004 * i), steps=2)
+    page.mouse.up()
+    page.get_by_test_id("pg-tool").get_by_text("drop").click()
+    page.get_by_test_id("pg-drop-shape").click()
+    page.get_by_role("option", name="star", exact=True).click()
+    page.get_by_test_id("pg-new-material").click()
+    page.get_by_role("option", name="fluid", exact=True).click()
+    page.mouse.click(*at(0.75, 0.85))
+    page.wait_for_timeout(600)
+    page.screenshot(path=os.path.join(folder, "playground_draw.png"))
+    page.get_by_test_id("reset").click()
+    page.get_by_test_id("pg-tool").get_by_text("pull").click()
 
 
 def main() -> None:
@@ -106,6 +150,8 @@ def main() -> None:
             if args.screenshots:
                 page.screenshot(path=os.path.join(args.screenshots, "playground.png"))
             page.mouse.up()
+            if args.screenshots:
+                playground_draw_screenshot(page, args.screenshots)
             stats = page.get_by_test_id("pg-stats").inner_text()
             browser.close()
     finally:

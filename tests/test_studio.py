@@ -296,6 +296,10 @@ def test_new_bodies_keep_to_the_box_the_budget_and_free_space():
     for shape in (pgmod.drop_shape("disk", (1.6, 0.5)), pgmod.stroke_shape([(0.02, 0.3), (0.02, 0.7)], 0.015)):
         with pytest.raises(pgmod.BodyRefused, match="outside the box"):
             pg.add_body("fluid", shape)
+    for at in ((0.5, 0.01), (0.99, 0.5), (float("nan"), 0.5)):
+        with pytest.raises(pgmod.BodyRefused, match="outside the box|not finite"):
+            pg.drop_body("snow", "disk", at)
+    assert pg.n == n0
     # Half over the wall: only the particles inside the interior are added.
     pg.add_body("fluid", pgmod.drop_shape("square", (0.03, 0.9)))
     assert float(pg.state.x[n0:].min()) >= lo and float(pg.state.x[n0:].max()) <= hi

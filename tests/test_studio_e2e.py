@@ -299,3 +299,260 @@ def test_stop_and_resume_from_the_page(browser, server, pages):
     with open(os.path.join(run_dir, "metrics.json")) as f:
         assert json.load(f)["iterations"] == 8
     assert errors == [], errors
+
+
+# ---------------------------------------------------------------------------------------------- compare, downloads
+
+
+@pytest.fixture(scope="module")
+def two_runs(server):
+    """Two tiny finished runs in the server's outputs folder (disk -> ring, disk -> star), run by the CLI side by side."""
+    from mpmtorch.studio import runs
+
+    procs = []
+    for name, target, steps in (("cmp_ring", "ring", "20"), ("cmp_star", "star", "30")):
+        ov = runs.build_overrides({"run_name": name, "quality": "draft", "scene": "disk", "target": target,
+                                   "logging": "quiet", "sim.n_cells": "16", "sim.steps": steps,
+                                   "control.stride": "10", "optim.max_iterations": "2", "overwrite": True},
+                                  server["outputs"])
+        procs.append(runs.start(ov))
+    for p in procs:
+        p.proc.wait(300)
+        assert p.returncode == 0, p.log_tail()
+    return [p.directory for p in procs]
+
+
+def _pick(page, test_id, option):
+    """Choose ``option`` of a select; returns once its menu has gone (two menus at once confuse the next pick)."""
+    page.get_by_test_id(test_id).click()
+    page.get_by_role("option", name=option, exact=True).click()
+    page.wait_for_function("() => !document.querySelector('.q-menu')", timeout=10000)
+
+
+def _img_src(page, test_id):
+    return page.evaluate(f"() => document.querySelector('img[data-testid={test_id}]')?.src || ''")
+
+
+def test_compare_two_runs_side_by_side(browser, server, pages, two_runs):
+    import json
+
+    page, errors = _open(browser, server, pages)
+    _pick(page, "compare-a", "cmp_ring")
+    _pick(page, "compare-b", "cmp_star")
+    page.get_by_test_id("compare").click()
+    for side in ("a", "b"):
+        page.wait_for_function(f"() => document.querySelector('img[data-testid=compare-frame-{side}]')?.naturalWidth"
+                               f" > 0", timeout=30000)
+    # The metrics table: one row per run, the numbers from each run's metrics.json.
+    table = page.get_by_test_id("compare-table").inner_text()
+    for d in two_runs:
+        with open(os.path.join(d, "metrics.json")) as f:
+            m = json.load(f)
+        assert os.path.basename(d) in table and f"{m['loss']:.4g}" in table and f"{m['iou']:.3f}" in table
+    for heading in ("loss", "IoU", "ejected mass", "iterations", "wall time (s)"):
+        assert heading in table
+    # Both frames at the end (the slider starts at the longer run's end), in the mass colours, and different runs.
+    end = [_img_src(page, f"compare-frame-{s}") for s in ("a", "b")]
+    assert end[0] != end[1]
+    for s in ("a", "b"):
+        assert _only_mass_colors(_colors(page.get_by_test_id(f"compare-frame-{s}").screenshot()))
+    labels = page.locator("text=/run [AB], cmp_/").all_inner_texts()
+    assert any("step 20 of 20" in t for t in labels) and any("step 30 of 30" in t for t in labels), labels
+    _shot(page, "compare.png")
+    # One scrub moves both to the start: the same simulated time.
+    page.get_by_test_id("compare-scrub").scroll_into_view_if_needed()
+    box = page.get_by_test_id("compare-scrub").bounding_box()
+    page.mouse.click(box["x"] + 2, box["y"] + box["height"] / 2)
+    page.wait_for_function("() => [...document.querySelectorAll('div')].filter(e => /^run [AB], cmp_.*: step 0 of/"
+                           ".test(e.innerText)).length >= 2", timeout=15000)
+    # One rendering mode for both.
+    page.get_by_test_id("mode").get_by_text("points").click()
+    for s in ("a", "b"):
+        shown = None
+        for _ in range(60):
+            shown = _colors(page.get_by_test_id(f"compare-frame-{s}").screenshot())
+            if not _only_mass_colors(shown):
+                break
+            page.wait_for_timeout(250)
+        assert not _only_mass_colors(shown), f"run {s} still shows the mass rendering after switching to points"
+    assert errors == [], errors
+
+
+def _download(page, test_id, dest):
+    with page.expect_download(timeout=120000) as info:
+        page.get_by_test_id(test_id).click()
+    d = info.value
+    path = os.path.join(dest, d.suggested_filename)
+    d.save_as(path)
+    return path
+
+
+def _check_downloaded(folder, paths, n_frames, n_particles):
+    """Each downloaded file read back with the library that reads it: pillow, imageio-ffmpeg, zipfile, mpmtorch."""
+    import zipfile
+
+    import imageio_ffmpeg
+
+    from mpmtorch.shapes.pointcloud_io import load_particles
+
+    assert Image.open(paths["gif"]).n_frames == n_frames
+    reader = imageio_ffmpeg.read_frames(paths["mp4"])
+    meta = next(reader)
+    frames = [np.frombuffer(b, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for b in reader]
+    assert len(frames) == n_frames and meta["size"][0] > 100
+    assert (frames[-1] < 100).any() and (frames[-1] > 200).any()  # a picture, not a blank
+    png = np.asarray(Image.open(paths["png"]).convert("RGB"))
+    assert png.shape[0] > 100
+    with zipfile.ZipFile(paths["frames"]) as z:
+        assert len([n for n in z.namelist() if n.endswith(".png")]) == n_frames
+    with zipfile.ZipFile(paths["points"]) as z:
+        z.extractall(os.path.join(folder, "points"))
+    final = load_particles(os.path.join(folder, "points", "final.npz"))
+    assert final.particles.n == n_particles
+
+
+def _download_all(page, folder):
+    os.makedirs(folder, exist_ok=True)
+    return {k: _download(page, f"dl-{k}", folder) for k in ("gif", "mp4", "png", "frames", "points")}
+
+
+def test_mp4_and_every_download_of_a_finished_run(browser, server, pages, two_runs, tmp_path):
+    from mpmtorch.studio import views
+
+    page, errors = _open(browser, server, pages)
+    _pick(page, "runs", "cmp_ring")
+    page.get_by_test_id("open-run").click()
+    page.wait_for_function("() => /step 20 of 20 \\(controls.pt\\)/.test(document.body.innerText)", timeout=30000)
+    rp = views.replay(two_runs[0])
+    paths = _download_all(page, str(tmp_path))
+    assert os.path.basename(paths["mp4"]) == "cmp_ring_mass.mp4"
+    _check_downloaded(str(tmp_path), paths, len(rp), rp.scene.particles.n)
+    assert errors == [], errors
+
+
+def test_every_download_of_a_run_in_progress_and_of_a_stopped_run(browser, server, pages, tmp_path):
+    page, errors = _open(browser, server, pages)
+    _input(page, "run-name").fill("e2e_going")
+    page.get_by_test_id("preset-draft").click()
+    for key, value in (("sim.n_cells", "16"), ("sim.steps", "20"), ("control.stride", "10"),
+                       ("optim.max_iterations", "3000"), ("optim.tol", "0")):
+        _input(page, f"num-{key}").fill(value)
+    page.wait_for_function("() => document.querySelector('[data-testid=command]').innerText.includes('tol=0')",
+                           timeout=10000)
+    page.get_by_test_id("start").click()
+    # In progress: the frames are the newest checkpoint's.
+    page.wait_for_function("() => /iteration [1-9]/.test(document.querySelector('[data-testid=status]').innerText)"
+                           " && /\\(checkpoint_stage1.pt\\)/.test(document.body.innerText)", timeout=120000)
+    n_frames = int(page.evaluate("() => document.body.innerText.match(/step (\\d+) of (\\d+) \\(checkpoint/)[2]"))
+    going = _download_all(page, str(tmp_path / "going"))
+    status = page.get_by_test_id("status").inner_text()
+    assert status.startswith("running"), f"the run ended before its downloads were checked: {status}"
+    assert not os.path.exists(os.path.join(server["outputs"], "e2e_going", "animation.gif"))
+    page.get_by_test_id("stop").click()
+    page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('stopped')",
+                           timeout=30000)
+    stopped = _download_all(page, str(tmp_path / "stopped"))
+    from mpmtorch.studio import views
+
+    rp = views.replay(os.path.join(server["outputs"], "e2e_going"))
+    assert rp.steps[-1] == n_frames == 20
+    for folder, paths in (("going", going), ("stopped", stopped)):
+        _check_downloaded(str(tmp_path / folder), paths, len(rp), rp.scene.particles.n)
+    assert errors == [], errors
+
+
+# ---------------------------------------------------------------------------------------------- new bodies
+
+
+def _canvas_point(page, x, y):
+    box = page.get_by_test_id("playground").bounding_box()
+    return box["x"] + x * box["width"], box["y"] + (1 - y) * box["height"]
+
+
+def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
+    page, errors = _open(browser, server, pages)
+    page.get_by_role("tab", name="Playground").click()
+    page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 5", timeout=20000)
+    n0 = page.evaluate("mpmStudio.n")
+    page.get_by_test_id("pg-tool").get_by_text("draw").click()
+    _pick(page, "pg-new-material", "snow")
+    # Paint along the top of the box, above the default bodies, and release.
+    page.mouse.move(*_canvas_point(page, 0.2, 0.9))
+    page.mouse.down()
+    for i in range(1, 21):
+        page.mouse.move(*_canvas_point(page, 0.2 + 0.02 * i, 0.9), steps=2)
+    page.mouse.up()
+    page.wait_for_function(f"() => mpmStudio.n > {n0}", timeout=20000)
+    n1 = page.evaluate("mpmStudio.n")
+    assert "added a drawn blob of snow" in page.get_by_test_id("pg-message").inner_text()
+    k = n1 - n0
+    c1 = page.evaluate(f"mpmStudio.tailCom({k})")
+    assert abs(c1[1] - 0.9) < 0.05 and 0.2 < c1[0] < 0.65, c1
+    _shot(page, "playground_draw.png")
+    # The new particles fall: their centre drops, frame after frame (no time limit but the wait's).
+    page.wait_for_function(f"() => mpmStudio.tailCom({k})[1] < {c1[1] - 0.05}", timeout=30000)
+    # Drop a disk of fluid at a click, then a click in the wall band is refused on the page; the loop goes on.
+    page.get_by_test_id("pg-tool").get_by_text("drop").click()
+    _pick(page, "pg-new-material", "fluid")
+    page.mouse.click(*_canvas_point(page, 0.5, 0.85))
+    page.wait_for_function(f"() => mpmStudio.n > {n1}", timeout=20000)
+    n2 = page.evaluate("mpmStudio.n")
+    page.mouse.click(*_canvas_point(page, 0.5, 0.003))
+    page.wait_for_function("() => document.querySelector('[data-testid=pg-message]').innerText.includes('refused')",
+                           timeout=20000)
+    assert "outside the box" in page.get_by_test_id("pg-message").inner_text()
+    f = page.evaluate("mpmStudio.frames")
+    page.wait_for_function(f"() => mpmStudio.frames > {f + 5}", timeout=20000)
+    assert page.evaluate("mpmStudio.n") == n2
+    # Reset: the default scene again.
+    page.get_by_test_id("reset").click()
+    page.wait_for_function(f"() => mpmStudio.n === {n0}", timeout=20000)
+    assert errors == [], errors
+
+
+def test_a_non_utf8_file_name_posted_to_the_upload_is_refused_and_the_server_keeps_running(browser, server, pages):
+    """Browsers send UTF-8 names; a hand-made request need not. Post raw bytes as the file name to the page's upload
+    route, once with a non-image and once with a good PNG."""
+    import http.client
+    from urllib.parse import urlparse
+
+    page, errors = _open(browser, server, pages)
+    client_id = page.evaluate("window.clientId")
+    element = page.evaluate("() => document.querySelector('[data-testid=upload-scene]').id").lstrip("c")
+    good = io.BytesIO()
+    yy, xx = np.mgrid[0:64, 0:64]
+    Image.fromarray(np.where((xx - 32) ** 2 + (yy - 32) ** 2 < 400, 0, 255).astype(np.uint8)).save(good, "PNG")
+    u = urlparse(server["url"])
+    for data, expect in ((b"not a picture", "refused"), (good.getvalue(), "accepted")):
+        boundary = b"mpmtorchboundary"
+        body = (b"--" + boundary + b"\r\nContent-Disposition: form-data; name=\"file\"; filename=\"\xff\xfe\xc3(bad.png\""
+                b"\r\nContent-Type: image/png\r\n\r\n" + data + b"\r\n--" + boundary + b"--\r\n")
+        conn = http.client.HTTPConnection(u.hostname, u.port, timeout=20)
+        conn.request("POST", f"/_nicegui/client/{client_id}/upload/{element}", body=body,
+                     headers={"Content-Type": "multipart/form-data; boundary=" + boundary.decode()})
+        status = conn.getresponse().status
+        conn.close()
+        assert status < 500, status
+        if expect == "refused":
+            page.wait_for_function("() => document.querySelector('[data-testid=message]').innerText.includes("
+                                   "'refused')", timeout=15000)
+            text = page.get_by_test_id("message").inner_text()
+            assert "not an image" in text and "bad.png" in text, text
+        else:
+            page.wait_for_function("() => document.querySelector('[data-testid=command]').innerText.includes("
+                                   "'scene=image')", timeout=15000)
+    assert urllib.request.urlopen(server["url"] + "/", timeout=5).status == 200 and server["proc"].poll() is None
+    assert errors == [], errors
+
+
+def test_uploaded_files_are_served_only_from_the_upload_folder(server):
+    import urllib.error
+
+    for path in ("../secret.txt", "%2e%2e/%2e%2e/secret.txt", "..%2f..%2fsecret.txt", "/etc/passwd",
+                 "%2e%2e%2f%2e%2e%2f%2e%2e%2fetc%2fpasswd"):
+        try:
+            with urllib.request.urlopen(server["url"] + "/studio/uploads/" + path, timeout=5) as r:
+                body = r.read()
+            assert b"secret" not in body and b"root:" not in body, path
+        except urllib.error.HTTPError as e:
+            assert e.code == 404, (path, e.code)

@@ -403,8 +403,11 @@ class MorphPanel:
             for side in ("A", "B"):
                 with ui.column().classes("items-center gap-0"):
                     self.cmp_labels.append(ui.label(f"run {side}").classes("text-xs"))
-                    self.cmp_frames.append(ui.image().classes("w-[320px] h-[320px]").props(
-                        f"data-testid=compare-frame-{side.lower()} no-transition"))
+                    # A plain <img> rather than ui.image (Quasar's QImg wraps its own): the element's src is the
+                    # picture shown, which the browser tests read.
+                    self.cmp_frames.append(ui.element("img").classes("w-[320px] h-[320px]").style(
+                        "image-rendering:pixelated").props(
+                        f"data-testid=compare-frame-{side.lower()}"))
         with ui.row().classes("items-center gap-2"):
             self.cmp_slider = ui.slider(min=0, max=1, step=0.001, value=0, on_change=lambda _: self.show_compare()) \
                 .classes("w-[560px]").props("data-testid=compare-scrub")
@@ -448,7 +451,8 @@ class MorphPanel:
         for side, name, rp, img, label in zip(("A", "B"), self.cmp_names, self.cmp_replays, self.cmp_frames,
                                               self.cmp_labels):
             i = rp.index_at(t)
-            img.set_source(views.data_url(rp.frame(i, self.mode.value, self.overlay.value)))
+            img.props["src"] = views.data_url(rp.frame(i, self.mode.value, self.overlay.value))
+            img.update()
             label.text = f"run {side}, {name}: step {rp.steps[i]} of {rp.steps[-1]} ({rp.source})"
 
     # ------------------------------------------------------------------------ viewer
@@ -458,7 +462,8 @@ class MorphPanel:
 
         with ui.row().classes("items-center gap-4"):
             self.mode = ui.toggle(list(views.MODES), value="mass",
-                                  on_change=lambda _: (self.show_frame(), self.refresh_preview())).props(
+                                  on_change=lambda _: (self.show_frame(), self.refresh_preview(),
+                                                       self.show_compare())).props(
                 "data-testid=mode")
             self.overlay = ui.checkbox("target overlay", value=True,
                                        on_change=lambda _: (self.show_frame(), self.show_compare()))
@@ -633,19 +638,22 @@ class PlaygroundPanel:
                 if len(self.stroke) < 10 * pgmod.MAX_STROKE_POINTS:
                     self.stroke.append(at)
         elif self.tool == "drop" and down and at is not None:
-            await self.add(lambda: pgmod.drop_shape(self.drop_name, at), f"a {self.drop_name}")
+            name = self.drop_name
+            await self.add(lambda kind: self.pg.drop_body(kind, name, at), f"a {name}")
 
     async def release(self, _=None):
         self.pg.well = None
         if self.tool == "draw" and self.stroke:
             points, self.stroke = self.stroke, []
-            await self.add(lambda: pgmod.stroke_shape(points, self.brush), "a drawn blob")
+            radius = self.brush
+            await self.add(lambda kind: self.pg.add_body(kind, pgmod.stroke_shape(points, radius)), "a drawn blob")
 
-    async def add(self, make_shape, what: str):
-        """Add a body (off the event loop: it waits for the frame being computed); refusals go on the page."""
+    async def add(self, add_body, what: str):
+        """``add_body(material)`` off the event loop (it waits for the frame being computed); refusals go on the
+        page."""
         kind = self.new_material
         try:
-            n = await asyncio.to_thread(lambda: self.pg.add_body(kind, make_shape()))
+            n = await asyncio.to_thread(add_body, kind)
         except ValueError as exc:
             self.say(f"refused: {exc}", bad=True)
             return

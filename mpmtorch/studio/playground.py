@@ -208,6 +208,16 @@ class Playground:
         g = self.grid
         return float(g.origin[0] + WALL_BAND * g.dx), float(g.origin[0] + (g.res[0] - 1 - WALL_BAND) * g.dx)
 
+    def drop_body(self, kind: str, name: str, at) -> int:
+        """Drop the built-in shape ``name`` of material ``kind`` centred at ``at``, which must lie in the box's
+        interior; returns how many particles it added (see add_body)."""
+        x, y = _point(at, "drop point")
+        lo, hi = self.interior()
+        if not (lo <= x <= hi and lo <= y <= hi):
+            raise BodyRefused(f"the drop point ({x:.3f}, {y:.3f}) is outside the box (the interior is [{lo:.3f}, "
+                              f"{hi:.3f}] on both axes, inside the walls); click inside it")
+        return self.add_body(kind, drop_shape(name, (x, y)))
+
     def add_body(self, kind: str, shape: shp.Shape) -> int:
         """Fill ``shape`` with particles of material ``kind`` at rest and add them as a new body; returns how many.
 
