@@ -114,6 +114,18 @@ def _only_mass_colors(colors: set) -> bool:
     return colors <= allowed and tuple(DENSITY_COLORS["low"]) in colors
 
 
+def _shown(page, test_id, ok, tries=120):
+    """The colours an element shows once ``ok(colours)`` holds, polled from screenshots (a picture arrives over the
+    websocket and decodes in its own time: no fixed wait); the last colours seen if it never does."""
+    colors = None
+    for _ in range(tries):
+        colors = _colors(page.get_by_test_id(test_id).screenshot())
+        if ok(colors):
+            break
+        page.wait_for_timeout(250)
+    return colors
+
+
 def _shot(page, name):
     if SHOTS:
         os.makedirs(SHOTS, exist_ok=True)
@@ -174,9 +186,7 @@ def test_optimization_from_the_page_writes_the_cli_run_directory(browser, server
     assert _only_mass_colors(frame), sorted(frame)[:20]
     _shot(page, "morph.png")
     page.get_by_test_id("mode").get_by_text("ellipses").click()
-    page.wait_for_timeout(800)
-    frame = page.get_by_test_id("frame").screenshot()
-    assert not _only_mass_colors(_colors(frame))
+    assert not _only_mass_colors(_shown(page, "frame", lambda c: not _only_mass_colors(c)))
     assert errors == [], errors
 
 
@@ -261,11 +271,22 @@ def test_two_tabs_do_not_interfere(browser, server, pages):
     for p in (a, b):
         p.get_by_role("tab", name="Playground").click()
         p.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 3", timeout=20000)
+    # A body dropped in one tab's playground is not in the other's.
+    na, nb = a.evaluate("mpmStudio.n"), b.evaluate("mpmStudio.n")
+    a.get_by_test_id("pg-tool").get_by_text("drop").click()
+    a.mouse.click(*_canvas_point(a, 0.5, 0.9))
+    a.wait_for_function(f"() => mpmStudio.n > {na}", timeout=20000)
+    fb = b.evaluate("mpmStudio.frames")
+    b.wait_for_function(f"() => mpmStudio.frames > {fb + 3}", timeout=20000)
+    assert b.evaluate("mpmStudio.n") == nb
+    # Pausing one tab stops its frames only: b draws on (however slowly the machine runs) while a draws none.
     a.get_by_test_id("pause").click()
-    a.wait_for_timeout(400)
+    a.wait_for_function("() => document.querySelector('[data-testid=pause]').innerText.toLowerCase() === 'run'",
+                        timeout=10000)
+    a.wait_for_timeout(300)  # a frame already on its way when the pause arrived
     fa, fb = a.evaluate("mpmStudio.frames"), b.evaluate("mpmStudio.frames")
-    b.wait_for_timeout(1000)
-    assert a.evaluate("mpmStudio.frames") - fa <= 1 and b.evaluate("mpmStudio.frames") - fb > 3
+    b.wait_for_function(f"() => mpmStudio.frames > {fb + 10}", timeout=30000)
+    assert a.evaluate("mpmStudio.frames") - fa <= 1
     assert errors_a == [] and errors_b == []
 
 
@@ -368,12 +389,7 @@ def test_compare_two_runs_side_by_side(browser, server, pages, two_runs):
     # One rendering mode for both.
     page.get_by_test_id("mode").get_by_text("points").click()
     for s in ("a", "b"):
-        shown = None
-        for _ in range(60):
-            shown = _colors(page.get_by_test_id(f"compare-frame-{s}").screenshot())
-            if not _only_mass_colors(shown):
-                break
-            page.wait_for_timeout(250)
+        shown = _shown(page, f"compare-frame-{s}", lambda c: not _only_mass_colors(c))
         assert not _only_mass_colors(shown), f"run {s} still shows the mass rendering after switching to points"
     assert errors == [], errors
 
