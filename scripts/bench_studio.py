@@ -52,14 +52,23 @@ def measure(page, seconds: float) -> float:
     return (page.evaluate("mpmStudio.frames") - f0) / (time.perf_counter() - t0)
 
 
+def _pick(page, test_id: str, option: str) -> None:
+    """Choose ``option`` of a select and wait for its menu to go (two open menus confuse the next pick)."""
+    page.get_by_test_id(test_id).click()
+    page.get_by_role("option", name=option, exact=True).click()
+    page.wait_for_function("() => !document.querySelector('.q-menu')", timeout=10000)
+
+
 def _draft_morph(page, name: str, target: str) -> None:
     """A draft disk -> ``target`` morph started from the page, waited for."""
     page.locator('input[data-testid="run-name"]').fill(name)
-    page.get_by_test_id("sel-target").click()
-    page.get_by_role("option", name=target, exact=True).click()
+    _pick(page, "sel-target", target)
     page.get_by_test_id("preset-draft").click()
     page.wait_for_timeout(1500)
     page.get_by_test_id("start").click()
+    # First this run's own status (the previous run's "finished" may still be on the page), then its end.
+    page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('running')",
+                           timeout=60000)
     page.wait_for_function("() => document.querySelector('[data-testid=status]').innerText.startsWith('finished')",
                            timeout=300000)
     page.wait_for_timeout(2500)
@@ -79,8 +88,7 @@ def morph_screenshots(page, folder: str) -> None:
     page.get_by_test_id("frame").screenshot(path=os.path.join(folder, "morph_ellipses.png"))
     page.get_by_test_id("mode").get_by_text("mass").click()
     for side, run in (("a", "disk_to_ring"), ("b", "disk_to_star")):
-        page.get_by_test_id(f"compare-{side}").click()
-        page.get_by_role("option", name=run, exact=True).click()
+        _pick(page, f"compare-{side}", run)
     page.get_by_test_id("compare").click()
     page.wait_for_function("() => document.querySelector('img[data-testid=compare-frame-b]')?.naturalWidth > 0",
                            timeout=60000)
@@ -97,18 +105,15 @@ def playground_draw_screenshot(page, folder: str) -> None:
     box = page.get_by_test_id("playground").bounding_box()
     at = lambda x, y: (box["x"] + x * box["width"], box["y"] + (1 - y) * box["height"])  # noqa: E731
     page.get_by_test_id("pg-tool").get_by_text("draw").click()
-    page.get_by_test_id("pg-new-material").click()
-    page.get_by_role("option", name="snow", exact=True).click()
+    _pick(page, "pg-new-material", "snow")
     page.mouse.move(*at(0.15, 0.88))
     page.mouse.down()
     for i in range(1, 26):
         page.mouse.move(*at(0.15 + 0.016 * i, 0.88 - 0.004 * i), steps=2)
     page.mouse.up()
     page.get_by_test_id("pg-tool").get_by_text("drop").click()
-    page.get_by_test_id("pg-drop-shape").click()
-    page.get_by_role("option", name="star", exact=True).click()
-    page.get_by_test_id("pg-new-material").click()
-    page.get_by_role("option", name="fluid", exact=True).click()
+    _pick(page, "pg-drop-shape", "star")
+    _pick(page, "pg-new-material", "fluid")
     page.mouse.click(*at(0.75, 0.85))
     page.wait_for_timeout(600)
     page.screenshot(path=os.path.join(folder, "playground_draw.png"))
@@ -150,9 +155,9 @@ def main() -> None:
             if args.screenshots:
                 page.screenshot(path=os.path.join(args.screenshots, "playground.png"))
             page.mouse.up()
+            stats = page.get_by_test_id("pg-stats").inner_text()
             if args.screenshots:
                 playground_draw_screenshot(page, args.screenshots)
-            stats = page.get_by_test_id("pg-stats").inner_text()
             browser.close()
     finally:
         if proc is not None:

@@ -301,6 +301,8 @@ class MorphPanel:
                                     f"iterations" if rc == 0 and prog["done"] else f"failed (exit {rc}); see the log")
         elif prog["done"]:
             self.status.text = f"finished: loss {prog['metrics']['loss']:.4g} after {prog['iteration']} iterations"
+        if not os.path.isfile(os.path.join(d, "config_resolved.yaml")):
+            return  # a run just started: the CLI writes its config once every check has passed
         key = self._replay_key(d)
         running_here = p is not None and p.running and p.directory == d
         # While the run goes, its newest checkpoint is replayed at most every LIVE_REPLAY_S (a replay costs a
@@ -415,7 +417,7 @@ class MorphPanel:
         self.cmp_table = ui.table(
             columns=[{"name": "side", "label": "", "field": "side"}] +
                     [{"name": k, "label": h, "field": k} for k, h in compare.COLUMNS],
-            rows=[], row_key="side").props("dense flat data-testid=compare-table").classes("w-[660px]")
+            rows=[], row_key="side").props("dense flat wrap-cells data-testid=compare-table").classes("w-[760px]")
 
     async def compare(self):
         from nicegui import run
