@@ -380,8 +380,8 @@ class MorphPanel:
         ui.notify(f"preparing the {kind} of {name} ({len(rp)} frames, {rp.source})")
         try:
             filename, data = await run.io_bound(downloads.make, kind, rp, name, mode, overlay, rp.fps)
-        except (RuntimeError, ValueError, OSError) as exc:
-            self.error(f"{kind} download: {exc}")
+        except Exception as exc:  # no MP4 writer, a disk error, a run directory from elsewhere: say so, keep serving
+            self.error(f"{kind} download: {type(exc).__name__}: {exc}")
             return
         with self.root:
             ui.download.content(data, filename, downloads.MEDIA_TYPES[kind])
