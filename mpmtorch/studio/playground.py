@@ -45,8 +45,8 @@ BODIES = (
 DEFAULTS = {"E": 400.0, "nu": 0.2, "gravity": 20.0, "dt": 2.5e-4, "well": 150.0, "substeps": 8}
 WELL_CORE = 0.05  # r0 (world units)
 WALL_BAND = 3
-# The most particles the scene may hold once bodies are drawn or dropped: twice the default scene, so a frame costs
-# at most about twice the default's (the frame-rate goal is stated for the default ~5,000).
+# The most particles the scene may hold once bodies are drawn or dropped: twice the default scene (the frame-rate
+# goal is stated for the default ~5,000; a full budget cost 1.6x its CPU time per frame, README).
 PARTICLE_BUDGET = 10_000
 # Built-in shapes a click drops, their width (world units), and the brush radius range of a drawn stroke.
 DROP_SHAPES = {"disk": shp.disk, "square": shp.square, "star": shp.star, "heart": shp.heart}
