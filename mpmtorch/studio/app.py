@@ -5,8 +5,9 @@
 
 Two tabs. Morph: set up a morph from the config groups (or uploaded PNGs), see the target over the initial body, run
 the equivalent ``mpmtorch-morph`` command in a background subprocess (Start / Stop / Resume), watch its loss, scrub
-through its frames in three renderings, download its files, open earlier runs. Playground: elastic, snow and fluid
-bodies in a box in real time, pulled toward the pointer by a gravity well.
+through its frames in three renderings, download them (GIF, MP4, PNG frames, point clouds), open earlier runs and
+compare two side by side. Playground: elastic, snow and fluid bodies in a box in real time, pulled toward the pointer
+by a gravity well; new bodies drawn or dropped with the pointer.
 
 Every browser tab is a NiceGUI client with its own state (form, process, playground); nothing is shared between
 them but the outputs folder.
