@@ -135,6 +135,8 @@ def choose_cpu_level(built: tuple, supported: list, requested: str | None, nativ
 
 
 def this_cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (platform.processor() elsewhere): what `native` kernels are tied to, and
+    what the benchmarks print."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
