@@ -216,6 +216,14 @@ def _build_ext_class(with_cuda: bool, levels: list):
         """Writes mpmtorch/_build_info.py beside the built extension: in build_lib (so in the wheel) and, for in-place
         and editable builds, beside the copy in the source tree."""
 
+        def finalize_options(self):
+            super().finalize_options()
+            # Object files in a folder that outlives the build (ninja then recompiles only what changed): pip's
+            # editable builds (PEP 660) otherwise compile into a fresh temporary folder each time, so every
+            # `pip install -e .` recompiled every kernel level from scratch.
+            if "build_temp" not in self.distribution.get_option_dict("build_ext"):  # --build-temp still wins
+                self.build_temp = os.path.join(HERE, "build", "objects")
+
         def run(self):
             super().run()
             info = _build_info(with_cuda, levels)
