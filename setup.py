@@ -16,13 +16,16 @@ Environment:
                            avx512 is not in the default: it measured no faster than avx2 on these scalar-per-particle
                            kernels (README, CPU kernel levels) and each level adds a full compile of csrc/cpu
   MPMTORCH_NATIVE=1        shorthand for MPMTORCH_CPU_LEVELS=native: kernels for this CPU only (-march=native)
+  MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off: all levels then give the same bits on the
+                           same input, at 10-13% of the avx2 level's speed (README, CPU kernel levels)
+  MPMTORCH_SDIST=1         set by the build backend for sdists: metadata and sources only, no torch needed
 
 CPU kernels. _C (the op schema, the autograd, the CUDA kernels) is built for the compiler's baseline target. The CPU
 kernels (csrc/cpu/*.cpp) are built once per instruction-set level into their own libraries, mpmtorch/_cpu_<level>.so,
 and mpmtorch/ops/extension.py loads the highest level this CPU supports at import (MPMTORCH_CPU_KERNELS=<level>
-picks one). The portable levels are compiled with -ffp-contract=off, so they give bit-identical results on the same
-input whichever is loaded; `native` keeps the compiler's FMA contraction and may differ from them in the last bits.
-  MPMTORCH_SDIST=1         set by the build backend for sdists: metadata and sources only, no torch needed
+picks one). Each level keeps the compiler's floating-point contraction (a*b+c as one FMA where the level has FMA), so
+the avx2 / avx512 / native levels agree with baseline to rounding, not bit for bit; results are bit-identical across
+thread counts at every level, and across levels with MPMTORCH_IDENTICAL_LEVELS=1.
 """
 
 import glob
@@ -132,12 +135,14 @@ def _level_sources(level: str) -> list:
 def _cpu_kernel_extension(level: str, include_dirs: list):
     """mpmtorch._cpu_<level>: the CPU kernels and their registration, for one instruction-set level. It has no module
     init function (it is loaded with torch.ops.load_library, not imported) and takes thread_status() from _C."""
-    portable = [] if level == "native" else ["-ffp-contract=off"]
+    # FMA contraction is worth 10-13% per step at the avx2 level (measured: README, CPU kernel levels); without it the
+    # levels compute the same operations in the same order and give the same bits.
+    identical = ["-ffp-contract=off"] if os.environ.get("MPMTORCH_IDENTICAL_LEVELS") == "1" else []
     return CppExtension(
         f"mpmtorch._cpu_{level}",
         _level_sources(level),
         include_dirs=include_dirs,
-        extra_compile_args={"cxx": _opt_flags() + ["-fvisibility=hidden", "-fopenmp"] + portable
+        extra_compile_args={"cxx": _opt_flags() + ["-fvisibility=hidden", "-fopenmp"] + identical
                             + CPU_LEVEL_FLAGS[level]},
         # torch's libgomp.so.1 is already loaded when this library is, so the process keeps one OpenMP runtime.
         extra_link_args=["-fopenmp"],
@@ -208,6 +213,8 @@ def _build_info(with_cuda: bool, levels: list) -> str:
         f"CUDA_VERSION = {torch.version.cuda if with_cuda else None!r}  # CUDA of its kernels; None: CPU kernels only\n"
         f"CPU_LEVELS = {tuple(levels)!r}  # the CPU kernel libraries built (mpmtorch/_cpu_<level>.so)\n"
         f"NATIVE_CPU = {(_cpu_model() if 'native' in levels else None)!r}  # the only CPU model `native` kernels run on\n"
+        f"IDENTICAL_LEVELS = {os.environ.get('MPMTORCH_IDENTICAL_LEVELS') == '1'!r}  # levels built without FMA "
+        "contraction (same bits at every level)\n"
     )
 
 

@@ -8,7 +8,7 @@
 #     run at a tiny size and a slice of the tests passes, from a folder outside the repository (the configs and the
 #     extension ship inside the package);
 #     the wheel holds the CPU kernels of the default x86-64 levels (baseline, avx2), the baseline ones and _C use
-#     no AVX registers (tests/test_cpu_kernels.py), and the levels give bit-identical rollouts;
+#     no AVX registers (tests/test_cpu_kernels.py), and the levels agree with baseline to rounding;
 #  3. under a mismatched torch (simulated: the running torch reports another version) `import mpmtorch` refuses with
 #     the one sentence that names both versions, before loading the extension.
 # Each step prints its running time. The wheel build is a full compile (about 1.5 min of a 2-core machine); the fresh

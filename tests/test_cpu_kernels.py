@@ -1,5 +1,6 @@
-"""The CPU kernel libraries, one per instruction-set level: which one loads, the refusals, and that the portable
-levels give the same bits (setup.py compiles them with -ffp-contract=off for that)."""
+"""The CPU kernel libraries, one per instruction-set level: which one loads, the refusals, and that every level agrees
+with baseline (to rounding: the levels with FMA contract a*b+c; bit for bit in a MPMTORCH_IDENTICAL_LEVELS=1 build)
+and gives the same bits for any thread count."""
 
 from __future__ import annotations
 
@@ -117,23 +118,33 @@ def _rollout(level: str, threads: int = 1) -> dict:
     return result
 
 
-def test_portable_levels_give_bit_identical_rollouts_and_gradients():
-    here = [lv for lv in ALL if lv in _built() and lv in torch.ops.mpmtorch.cpu_levels()]
-    if len(here) < 2:
-        pytest.skip(f"fewer than two portable levels both built and runnable here (built {_built()})")
+def _runnable_levels() -> list:
+    from mpmtorch import _build_info
+
+    native_here = getattr(_build_info, "NATIVE_CPU", None) == extension.this_cpu_model()
+    return [lv for lv in _built() if lv in torch.ops.mpmtorch.cpu_levels() or (lv == "native" and native_here)]
+
+
+def test_every_level_agrees_with_baseline_and_is_the_same_for_any_thread_count():
+    from mpmtorch import _build_info
+
+    here = _runnable_levels()
+    if "baseline" not in here or len(here) < 2:
+        pytest.skip(f"needs baseline and another level, both built and runnable here (built {_built()})")
     results = {level: _rollout(level) for level in here}
-    first = results[here[0]]
+    base = results["baseline"]
+    identical = bool(getattr(_build_info, "IDENTICAL_LEVELS", False))
     for level in here[1:]:
-        assert results[level] == first, f"{level} differs from {here[0]}"
-
-
-def test_native_kernels_agree_with_the_portable_ones_to_rounding():
-    if "native" not in _built() or "baseline" not in _built():
-        pytest.skip("needs a build with both the native and the baseline level (MPMTORCH_CPU_LEVELS=...,native)")
-    native, base = _rollout("native"), _rollout("baseline")
-    for key, (_, loss, gsum) in base.items():
-        tol = 1e-4 if "float32" in key else 1e-10
-        assert native[key][1] == pytest.approx(loss, rel=tol) and native[key][2] == pytest.approx(gsum, rel=tol)
+        if identical:
+            assert results[level] == base, f"{level} differs from baseline in a MPMTORCH_IDENTICAL_LEVELS=1 build"
+            continue
+        for key, (_, loss, gsum) in base.items():
+            tol = 1e-4 if "float32" in key else 1e-10
+            assert results[level][key][1] == pytest.approx(loss, rel=tol), f"{level} {key} loss"
+            assert results[level][key][2] == pytest.approx(gsum, rel=tol), f"{level} {key} gradient"
+    # Within a level the bits do not depend on the thread count (the strip schedule fixes every sum's order).
+    top = here[-1]
+    assert _rollout(top, threads=2) == results[top], f"{top}: 2 threads differ from 1"
 
 
 def test_a_level_this_build_lacks_is_refused_at_import_with_the_sentence():
