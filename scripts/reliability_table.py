@@ -44,29 +44,8 @@ from mpmtorch.shapes.pointcloud_io import load_particles, save_particles
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
 ROOT = os.path.abspath(os.path.join(os.path.dirname(mpmtorch.__file__), ".."))
-TINY = ["sim.n_cells=16", "sim.steps=20", "control.stride=10", "logging=quiet", "logging.render_px=64",
-        "optim.max_iterations=2", "optim.tol=0", "sim.threads=1"]
-KILL_AT_WRITE = r"""
-import os, runpy, signal, sys
-name, nth = sys.argv[1], int(sys.argv[2])
-real, seen = os.replace, [0]
-def replace(src, dst, *a, **k):
-    if os.path.basename(os.fspath(dst)) == name:
-        seen[0] += 1
-        if seen[0] == nth:
-            os.kill(os.getpid(), signal.SIGKILL)
-    return real(src, dst, *a, **k)
-os.replace = replace
-sys.argv = ["mpmtorch-morph"] + sys.argv[3:]
-runpy.run_module("mpmtorch.app.morph", run_name="__main__")
-"""
-HOLD_LOCK = r"""
-import sys, time
-from mpmtorch.app.rundir import RunDirLock
-RunDirLock(sys.argv[1]).acquire()
-print("locked", flush=True)
-time.sleep(300)
-"""
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+from reliability_probes import HOLD_LOCK, KILL_AT_WRITE, TINY  # noqa: E402  (the tests' very faults)
 # Exceptions that are answers (a refusal with a message); anything else is a crash.
 ANSWERS = (ValueError, FileNotFoundError)
 

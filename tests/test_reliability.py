@@ -24,7 +24,7 @@ from hydra import compose, initialize_config_dir
 from mpmtorch.app import build
 from mpmtorch.app.config import ConfigError, register_configs
 from mpmtorch.app.morph import RunFailedError, run_morph
-from mpmtorch.app.outputs import RunDirectoryError, load_controls, save_controls
+from mpmtorch.app.outputs import RunDirectoryError, load_controls
 from mpmtorch.app.rundir import LOCK_NAME, RunDirectoryLockedError
 from mpmtorch.app.simulate import run_simulate
 from mpmtorch.control.checkpoint import CheckpointError, content_digest, load_checkpoint
@@ -37,32 +37,7 @@ from mpmtorch.shapes.pointcloud_io import load_particles, load_point_cloud, save
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(build.__file__), "..", "configs"))
-# A tiny problem: 16 cells, 20 steps, 2 control steps, 2 iterations, no logging, one thread (bit-identical reruns).
-TINY = ["sim.n_cells=16", "sim.steps=20", "control.stride=10", "logging=quiet", "logging.render_px=64",
-        "optim.max_iterations=2", "optim.tol=0", "sim.threads=1"]
-# A process that runs mpmtorch-morph and kills itself with SIGKILL at the n-th rename onto a file of a given name:
-# the temporary file is written and flushed, the rename never happens (a kill at that write point).
-KILL_AT_WRITE = r"""
-import os, runpy, signal, sys
-name, nth = sys.argv[1], int(sys.argv[2])
-real, seen = os.replace, [0]
-def replace(src, dst, *a, **k):
-    if os.path.basename(os.fspath(dst)) == name:
-        seen[0] += 1
-        if seen[0] == nth:
-            os.kill(os.getpid(), signal.SIGKILL)
-    return real(src, dst, *a, **k)
-os.replace = replace
-sys.argv = ["mpmtorch-morph"] + sys.argv[3:]
-runpy.run_module("mpmtorch.app.morph", run_name="__main__")
-"""
-HOLD_LOCK = r"""
-import sys, time
-from mpmtorch.app.rundir import RunDirLock
-RunDirLock(sys.argv[1]).acquire()
-print("locked", flush=True)
-time.sleep(300)
-"""
+from reliability_probes import HOLD_LOCK, KILL_AT_WRITE, TINY  # noqa: E402  (tests/ is on sys.path)
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -23,7 +23,6 @@ with fixed random weights.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Optional, Sequence
 
 import torch
@@ -33,7 +32,7 @@ from ..physics.grid import Walls
 from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
-from .meters import median_ms
+from .meters import median_ms, print_rows
 from .step import _loss_weights
 from .scenes import DISK_RADIUS, disk_particles
 
@@ -148,11 +147,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     args = ap.parse_args(argv)
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
     rows = batched_rows(args.batches, args.grid, args.steps, args.repeats, dtype, args.threads, args.radius)
-    if args.json:
-        for r in rows:
-            print(json.dumps(r))
-    else:
-        print(format_table(rows))
+    print_rows(rows, args.json, format_table)
 
 
 if __name__ == "__main__":

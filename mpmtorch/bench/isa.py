@@ -25,6 +25,7 @@ import sys
 from typing import Optional, Sequence
 
 from .machine import banner, machine_info
+from .meters import print_rows
 
 KEYS = ("forward_ms", "forward_backward_ms", "forward_cpu_ms", "forward_backward_cpu_ms")
 
@@ -100,12 +101,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     rows = isa_benchmark(args.levels, args.grids, args.steps, args.rounds, args.threads, args.dtype)
-    if args.json:
-        for r in rows:
-            print(json.dumps(r))
-    else:
+    if not args.json:
         print(banner(machine_info(args.threads), f"{args.threads} thread(s), medians of {args.rounds} rounds"))
-        print(format_table(rows))
+    print_rows(rows, args.json, format_table)
 
 
 if __name__ == "__main__":

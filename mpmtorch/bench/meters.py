@@ -7,13 +7,14 @@ Transient scratch inside a kernel (the grids the fused substep rebuilds in its b
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
 from typing import Callable
 
 import torch
 
-__all__ = ["SavedBytes", "median_ms", "time_ms"]
+__all__ = ["SavedBytes", "median_ms", "print_rows", "time_ms"]
 
 
 class SavedBytes:
@@ -61,3 +62,12 @@ def median_ms(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
         raise ValueError(f"median_ms: repeats must be >= 1, got {repeats}")
     times = [time_ms(fn) for _ in range(repeats)]
     return statistics.median(t[0] for t in times), statistics.median(t[1] for t in times)
+
+
+def print_rows(rows: list, as_json: bool, format_table: Callable[[list], str]) -> None:
+    """A benchmark's result on stdout: one JSON object per row (``--json``), else ``format_table(rows)``."""
+    if as_json:
+        for r in rows:
+            print(json.dumps(r))
+    else:
+        print(format_table(rows))

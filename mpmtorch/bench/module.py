@@ -19,7 +19,6 @@ Rows (``python -m mpmtorch.bench.module --json``: one JSON object per row, other
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 import traceback
@@ -32,6 +31,7 @@ from torch.overrides import TorchFunctionMode
 from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles, State
 from ..physics.simulator import Simulator
+from .meters import print_rows
 from .scenes import disk_particles
 
 READS = {"__bool__", "__int__", "__float__", "__index__", "__format__", "item", "tolist", "nonzero"}
@@ -204,11 +204,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     if not args.no_compile:
         for sim_backend in args.sim_backends:
             rows += compile_rows(args.grid, args.steps, args.repeats, dtype, args.compile_backend, sim_backend)
-    if args.json:
-        for r in rows:
-            print(json.dumps(r))
-    else:
-        print(format_table(rows))
+    print_rows(rows, args.json, format_table)
 
 
 if __name__ == "__main__":

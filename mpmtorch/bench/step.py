@@ -23,7 +23,6 @@ the step path (per-call work, grid passes, Python and autograd), rows named "ste
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Optional, Sequence
 
 import torch
@@ -32,7 +31,7 @@ from ..physics.materials import FixedCorotated
 from ..physics.particles import Particles
 from ..physics.simulator import Simulator
 from ..ops.extension import cpu_kernel_level
-from .meters import SavedBytes, median_ms
+from .meters import SavedBytes, median_ms, print_rows
 from .scenes import disk_particles
 
 WARMUP_STEPS = 3
@@ -149,11 +148,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     args = ap.parse_args(argv)
     rows = step_benchmark(grids=args.grids, steps=args.steps, threads=args.threads, repeats=args.repeats,
                           dtype=args.dtype, backends=args.backends, small=args.small)
-    if args.json:
-        for r in rows:
-            print(json.dumps(r))
-    else:
-        print(format_table(rows))
+    print_rows(rows, args.json, format_table)
 
 
 if __name__ == "__main__":
