@@ -17,7 +17,7 @@ Environment:
                            kernels (README, CPU kernel levels) and each level adds a full compile of csrc/cpu
   MPMTORCH_NATIVE=1        shorthand for MPMTORCH_CPU_LEVELS=native: kernels for this CPU only (-march=native)
   MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off: all levels then give the same bits on the
-                           same input, at 10-13% of the avx2 level's speed (README, CPU kernel levels)
+                           same input, 9-14% slower than the default avx2 level (README, CPU kernel levels)
   MPMTORCH_SDIST=1         set by the build backend for sdists: metadata and sources only, no torch needed
 
 CPU kernels. _C (the op schema, the autograd, the CUDA kernels) is built for the compiler's baseline target. The CPU
@@ -135,7 +135,7 @@ def _level_sources(level: str) -> list:
 def _cpu_kernel_extension(level: str, include_dirs: list):
     """mpmtorch._cpu_<level>: the CPU kernels and their registration, for one instruction-set level. It has no module
     init function (it is loaded with torch.ops.load_library, not imported) and takes thread_status() from _C."""
-    # FMA contraction is worth 10-13% per step at the avx2 level (measured: README, CPU kernel levels); without it the
+    # FMA contraction is worth 9-14% per step at the avx2 level (measured: README, CPU kernel levels); without it the
     # levels compute the same operations in the same order and give the same bits.
     identical = ["-ffp-contract=off"] if os.environ.get("MPMTORCH_IDENTICAL_LEVELS") == "1" else []
     return CppExtension(

@@ -173,7 +173,7 @@ def _load_cpu_kernels() -> str | None:
     level = choose_cpu_level(built, list(torch.ops.mpmtorch.cpu_levels()), os.environ.get("MPMTORCH_CPU_KERNELS"),
                              getattr(_build_info, "NATIVE_CPU", None), this_cpu_model())
     package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    paths = sorted(glob.glob(os.path.join(package, f"_cpu_{level}.*so")) + glob.glob(os.path.join(package, f"_cpu_{level}.pyd")))
+    paths = sorted(glob.glob(os.path.join(package, f"_cpu_{level}.*so")))
     if not paths:
         raise CpuKernelsError(f"mpmtorch: the CPU kernel library _cpu_{level} that this build records is missing from "
                           f"{package}; rebuild it with {rebuild_command()}.")
