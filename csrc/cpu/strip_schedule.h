@@ -15,6 +15,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 namespace mpmtorch {
@@ -30,8 +31,12 @@ struct StripSchedule {
   std::vector<int64_t> start;  // [num_strips + 1] offsets into order
   std::vector<int64_t> order;  // [N] particle indices sorted (stably) by strip
 
-  // base_row[p]: first stencil row of particle p, in [0, res0).
-  StripSchedule(const int64_t* base_row, int64_t n, int64_t res0, int64_t strip_height) {
+  // base_row[p]: first stencil row of particle p, in [0, res0). The strip height (the stencil width) is a
+  // compile-time constant, std::integral_constant<int, kWidth>: the binning divides every particle's row by it,
+  // twice, and a division by a variable cost the schedule most of its time.
+  template <typename StripHeight>
+  StripSchedule(const int64_t* base_row, int64_t n, int64_t res0, StripHeight) {
+    constexpr int64_t strip_height = StripHeight::value;
     num_strips = (res0 + strip_height - 1) / strip_height;
     start.assign(num_strips + 1, 0);
     order.resize(n);

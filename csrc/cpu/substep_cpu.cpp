@@ -96,7 +96,7 @@ static Status substep(const at::Tensor&, const ParticleInputs<T, D>& s, const T*
   RowRange touched;
   const auto rows = stencil_base_rows<T, D, Order>(s.x, s.n, g, st, &touched);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), s.n, g.res[0], BSpline<Order>::kWidth);
+  const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
   const GridScratch<T> scratch(size_t(nodes) * (1 + 2 * D));
@@ -139,7 +139,7 @@ static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s,
   RowRange touched;
   const auto rows = stencil_base_rows<T, D, Order>(s.x, s.n, g, st, &touched);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), s.n, g.res[0], BSpline<Order>::kWidth);
+  const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
   const GridScratch<T> scratch(size_t(nodes) * (2 + 4 * D));

@@ -26,7 +26,7 @@ static Status p2g(const at::Tensor&, const ParticleInputs<T, D>& in, const GridS
   Status st;
   const auto rows = stencil_base_rows<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), n, g.res[0], BSpline<Order>::kWidth);
+  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   const T dinv = inertia_inv<T, D, Order>(g);
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
@@ -110,7 +110,7 @@ static Status g2p_backward(const at::Tensor& xt, const T* gv, const T* gC, const
   const T dinv = inertia_inv<T, D, Order>(g);
   // dL/dv_i is a scatter, so the pass runs in strip order (race-free, deterministic); dL/dx is gathered in the same
   // stencil loop.
-  const StripSchedule schedule(rows.data(), n, g.res[0], BSpline<Order>::kWidth);
+  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
     s.build(Vec<T, D>::load(x + p * D), g);
@@ -129,7 +129,7 @@ static Status p2g_mass(const at::Tensor& xt, const T* m, const GridSpec<T, D>& g
   Status st;
   const auto rows = stencil_base_rows<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), n, g.res[0], BSpline<Order>::kWidth);
+  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
     s.build(Vec<T, D>::load(x + p * D), g);

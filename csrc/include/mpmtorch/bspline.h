@@ -108,28 +108,60 @@ struct Stencil {
     return inside;
   }
 
-  // Stencil node k (0 <= k < kSize): per-axis offsets, flat node index, weight, world-space weight gradient and
-  // world-space offset x_i - x_p.
-  MPM_HOST_DEVICE void node(int k, const GridSpec<T, D>& g, int64_t& flat, T& weight, Vec<T, D>& grad_weight,
-                            Vec<T, D>& dpos) const {
-    int off[D];
-    int rem = k;
-    for (int a = D - 1; a >= 0; --a) {
-      off[a] = rem % kWidth;
-      rem /= kWidth;
-    }
-    flat = 0;
-    weight = T(1);
-    for (int a = 0; a < D; ++a) {
-      flat = flat * g.res[a] + (base[a] + off[a]);
-      weight *= w[a][off[a]];
-      dpos[a] = (T(off[a]) - f[a]) * g.dx;
-    }
-    for (int a = 0; a < D; ++a) {
-      T gw = dw[a][off[a]] * g.inv_dx;
-      for (int b = 0; b < D; ++b)
-        if (b != a) gw *= w[b][off[b]];
-      grad_weight[a] = gw;
+  // Every stencil node in row-major order (last axis fastest), as fn(flat, weight, dpos) or, with WithGrad,
+  // fn(flat, weight, grad_weight, dpos): the flat node index, the weight prod_a w_a, its world-space gradient and the
+  // world-space offset dpos = x_i - x_p. The transfers visit 9-64 nodes per particle and this is their inner loop, so
+  // the loops walk the axes with an incremental row index and per-axis offsets computed once per particle (decoding
+  // a node number k into per-axis offsets per node cost the CPU kernels a third of their time).
+  template <bool WithGrad = false, typename Fn>
+  MPM_HOST_DEVICE void for_each_node(const GridSpec<T, D>& g, Fn&& fn) const {
+    static_assert(D == 2 || D == 3, "stencils are 2D or 3D");
+    T dpos_axis[D][kWidth];
+    for (int a = 0; a < D; ++a)
+      for (int i = 0; i < kWidth; ++i) dpos_axis[a][i] = (T(i) - f[a]) * g.dx;
+    Vec<T, D> dpos, gw;
+    if constexpr (D == 2) {
+      MPM_UNROLL
+      for (int i = 0; i < kWidth; ++i) {
+        const int64_t row = (base[0] + i) * g.res[1] + base[1];
+        dpos[0] = dpos_axis[0][i];
+        MPM_UNROLL
+        for (int j = 0; j < kWidth; ++j) {
+          dpos[1] = dpos_axis[1][j];
+          const T weight = w[0][i] * w[1][j];
+          if constexpr (WithGrad) {
+            gw[0] = dw[0][i] * g.inv_dx * w[1][j];
+            gw[1] = dw[1][j] * g.inv_dx * w[0][i];
+            fn(row + j, weight, gw, dpos);
+          } else {
+            fn(row + j, weight, dpos);
+          }
+        }
+      }
+    } else {
+      MPM_UNROLL
+      for (int i = 0; i < kWidth; ++i) {
+        dpos[0] = dpos_axis[0][i];
+        MPM_UNROLL
+        for (int j = 0; j < kWidth; ++j) {
+          const int64_t row = ((base[0] + i) * g.res[1] + (base[1] + j)) * g.res[2] + base[2];
+          dpos[1] = dpos_axis[1][j];
+          const T wij = w[0][i] * w[1][j];
+          MPM_UNROLL
+          for (int k = 0; k < kWidth; ++k) {
+            dpos[2] = dpos_axis[2][k];
+            const T weight = wij * w[2][k];
+            if constexpr (WithGrad) {
+              gw[0] = dw[0][i] * g.inv_dx * w[1][j] * w[2][k];
+              gw[1] = dw[1][j] * g.inv_dx * w[0][i] * w[2][k];
+              gw[2] = dw[2][k] * g.inv_dx * w[0][i] * w[1][j];
+              fn(row + k, weight, gw, dpos);
+            } else {
+              fn(row + k, weight, dpos);
+            }
+          }
+        }
+      }
     }
   }
 };

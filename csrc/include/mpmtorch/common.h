@@ -14,6 +14,15 @@
 #define MPM_HOST_DEVICE inline
 #endif
 
+// Fully unroll a short loop of compile-time trip count (a stencil axis: 3 or 4 nodes).
+#if defined(__CUDACC__)
+#define MPM_UNROLL _Pragma("unroll")
+#elif defined(__GNUC__)
+#define MPM_UNROLL _Pragma("GCC unroll 4")
+#else
+#define MPM_UNROLL
+#endif
+
 namespace mpmtorch {
 
 // Overloads instead of std:: so the same call compiles in device code for float and double.

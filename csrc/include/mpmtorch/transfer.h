@@ -35,28 +35,18 @@ MPM_HOST_DEVICE void p2g_particle(const Stencil<T, D, Order>& s, const GridSpec<
                                   const Mat<T, D>& A, T* grid_mass, T* grid_momentum, Add add) {
   Vec<T, D> mv;
   for (int a = 0; a < D; ++a) mv[a] = m * v[a];
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
+  s.for_each_node(g, [&](int64_t node, T w, const Vec<T, D>& dpos) {
     add(grid_mass + node, w * m);
     const Vec<T, D> Ad = matvec(A, dpos);
     for (int a = 0; a < D; ++a) add(grid_momentum + node * D + a, w * (mv[a] + Ad[a]));
-  }
+  });
 }
 
 // Mass-only scatter (used for the grid-mass loss and rendering).
 template <typename T, int D, int Order, typename Add>
 MPM_HOST_DEVICE void p2g_mass_particle(const Stencil<T, D, Order>& s, const GridSpec<T, D>& g, T m, T* grid_mass,
                                        Add add) {
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
-    add(grid_mass + node, w * m);
-  }
+  s.for_each_node(g, [&](int64_t node, T w, const Vec<T, D>&) { add(grid_mass + node, w * m); });
 }
 
 // VJP of p2g_particle, a pure gather. Given dL/dm_i and dL/d(mv)_i it returns, for this particle,
@@ -72,11 +62,7 @@ MPM_HOST_DEVICE void p2g_particle_vjp(const Stencil<T, D, Order>& s, const GridS
   grad_A = Mat<T, D>::zero();
   grad_m = T(0);
   Vec<T, D> sum_wgp = Vec<T, D>::zero();  // sum_i w gP_i
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
+  s.template for_each_node<true>(g, [&](int64_t node, T w, const Vec<T, D>& gw, const Vec<T, D>& dpos) {
     const T gm = grad_grid_mass[node];
     Vec<T, D> gp = Vec<T, D>::load(grad_grid_momentum + node * D);
     const Vec<T, D> Ad = matvec(A, dpos);
@@ -93,7 +79,7 @@ MPM_HOST_DEVICE void p2g_particle_vjp(const Stencil<T, D, Order>& s, const GridS
       for (int b = 0; b < D; ++b) grad_A.m[a][b] += w * gp[a] * dpos[b];
     }
     grad_m += w * (gm + gp_dot_v);
-  }
+  });
   // d/dx through dpos = x_i - x_p: -A^T sum_i w gP_i.
   const Vec<T, D> At = matvec_t(A, sum_wgp);
   for (int a = 0; a < D; ++a) {
@@ -108,15 +94,11 @@ MPM_HOST_DEVICE void p2g_mass_particle_vjp(const Stencil<T, D, Order>& s, const 
                                            const T* grad_grid_mass, Vec<T, D>& grad_x, T& grad_m) {
   grad_x = Vec<T, D>::zero();
   grad_m = T(0);
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
+  s.template for_each_node<true>(g, [&](int64_t node, T w, const Vec<T, D>& gw, const Vec<T, D>&) {
     const T gm = grad_grid_mass[node];
     for (int a = 0; a < D; ++a) grad_x[a] += gw[a] * gm * m;
     grad_m += w * gm;
-  }
+  });
 }
 
 // G2P gather: v_p = sum w v_i, C_p = D^-1 sum w v_i dpos^T. grid_v: [nodes, D].
@@ -125,17 +107,13 @@ MPM_HOST_DEVICE void g2p_particle(const Stencil<T, D, Order>& s, const GridSpec<
                                   const T* grid_v, Vec<T, D>& v, Mat<T, D>& C) {
   v = Vec<T, D>::zero();
   C = Mat<T, D>::zero();
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
+  s.for_each_node(g, [&](int64_t node, T w, const Vec<T, D>& dpos) {
     const Vec<T, D> vi = Vec<T, D>::load(grid_v + node * D);
     for (int a = 0; a < D; ++a) {
       v[a] += w * vi[a];
       for (int b = 0; b < D; ++b) C.m[a][b] += w * vi[a] * dpos[b];
     }
-  }
+  });
   for (int a = 0; a < D; ++a)
     for (int b = 0; b < D; ++b) C.m[a][b] *= dinv;
 }
@@ -147,11 +125,7 @@ MPM_HOST_DEVICE void g2p_particle_vjp(const Stencil<T, D, Order>& s, const GridS
                                       const T* grid_v, const Vec<T, D>& grad_v, const Mat<T, D>& grad_C,
                                       T* grad_grid_v, Vec<T, D>& grad_x, bool want_grid, bool want_x, Add add) {
   grad_x = Vec<T, D>::zero();
-  for (int k = 0; k < Stencil<T, D, Order>::kSize; ++k) {
-    int64_t node;
-    T w;
-    Vec<T, D> gw, dpos;
-    s.node(k, g, node, w, gw, dpos);
+  s.template for_each_node<true>(g, [&](int64_t node, T w, const Vec<T, D>& gw, const Vec<T, D>& dpos) {
     const Vec<T, D> gCd = matvec(grad_C, dpos);
     if (want_grid) {
       for (int a = 0; a < D; ++a) add(grad_grid_v + node * D + a, w * (grad_v[a] + dinv * gCd[a]));
@@ -163,7 +137,7 @@ MPM_HOST_DEVICE void g2p_particle_vjp(const Stencil<T, D, Order>& s, const GridS
       const Vec<T, D> gCtv = matvec_t(grad_C, vi);
       for (int a = 0; a < D; ++a) grad_x[a] += gw[a] * through_w - w * dinv * gCtv[a];
     }
-  }
+  });
 }
 
 }  // namespace mpmtorch
