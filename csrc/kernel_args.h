@@ -17,6 +17,13 @@
 
 namespace mpmtorch {
 
+// A kernel output shaped like t: uninitialised where backend B writes every element of its outputs
+// (B::kWritesEveryOutput), zeros otherwise.
+template <typename B>
+at::Tensor output_like(const at::Tensor& t) {
+  return B::kWritesEveryOutput ? at::empty_like(t) : at::zeros_like(t);
+}
+
 template <typename T, int D>
 GridSpec<T, D> make_grid_spec(const char* op, c10::ArrayRef<double> origin, double dx, c10::ArrayRef<int64_t> res) {
   TORCH_CHECK_VALUE(static_cast<int>(origin.size()) == D, op, ": origin must have ", D, " entries, got ",

@@ -14,6 +14,9 @@ namespace mpmtorch {
 struct CpuBackend {
   struct Guard {};
   static Guard guard(const at::Tensor&) { return {}; }
+  // Every CPU kernel writes each element of its per-particle outputs (gradients included), so the glue allocates
+  // them without zeroing: a 128^2 step's backward zeroed ~0.3 MB it then overwrote.
+  static constexpr bool kWritesEveryOutput = true;
 };
 
 // Lowers `slot` to p (the first failing particle wins, whatever the thread schedule).

@@ -38,6 +38,8 @@ struct CudaBackend {
   // Device guard for the op's tensors, all on the device of `t` (the glue's argument checks enforce that).
   // Returned through C++17 guaranteed copy elision: the guard itself cannot be moved.
   static c10::cuda::CUDAGuard guard(const at::Tensor& t) { return c10::cuda::CUDAGuard(t.device()); }
+  // The CUDA kernels skip out-of-grid particles and scatter with atomics: their outputs start from zeros.
+  static constexpr bool kWritesEveryOutput = false;
 
   // The device flag array [kNumFlags], every slot n ("no failure").
   static at::Tensor make_flags(const at::Tensor& like, int64_t n) {

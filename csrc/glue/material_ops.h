@@ -25,7 +25,7 @@ struct MaterialOps {
     thread_status() = Status{};
     check_material_inputs(op, F, mu, lam, material);
     const auto guard = B::guard(F);
-    auto tau = at::zeros_like(F);
+    at::Tensor tau = output_like<B>(F);
     const int64_t n = F.size(0);
     if (n == 0) return tau;
     AT_DISPATCH_FLOATING_TYPES(F.scalar_type(), "kirchhoff_stress", [&] {
@@ -48,7 +48,7 @@ struct MaterialOps {
     const auto G = grad_tau.contiguous();
     check_particles(op, "grad_tau", G, F.size(0), {F.size(1), F.size(1)}, F);
     const auto guard = B::guard(F);
-    auto gF = at::zeros_like(F), gmu = at::zeros_like(mu), glam = at::zeros_like(lam);
+    at::Tensor gF = output_like<B>(F), gmu = output_like<B>(mu), glam = output_like<B>(lam);
     const int64_t n = F.size(0);
     if (n == 0) return {gF, gmu, glam};
     AT_DISPATCH_FLOATING_TYPES(F.scalar_type(), "kirchhoff_stress_backward", [&] {

@@ -4,8 +4,9 @@
 //   B::guard(x)
 //   B::substep<T, D, O>(x, in, F, g, gp, dt, clamp, out) -> Status
 //   B::substep_backward<T, D, O>(x, in, F, g, gp, dt, clamp, gin, v_new, C_new, out, gF) -> Status
-// with `out` / `gF` zero-initialised for the backward. The forward reports a non-finite output as
-// kNonFiniteOutput with the particle index; which output (v', C' or F') is decided here, once.
+// with `out` / `gF` zero-initialised for the backward unless B::kWritesEveryOutput (then uninitialised: B writes
+// every element). The forward reports a non-finite output as kNonFiniteOutput with the particle index; which output
+// (v', C' or F') is decided here, once.
 #pragma once
 
 #include <ATen/ATen.h>
@@ -158,8 +159,8 @@ struct SubstepOps {
     check_particles(op, "v_new", v_new, n, {D}, x);
     check_particles(op, "C_new", C_new, n, {D, D}, x);
     const auto guard = B::guard(x);
-    auto gx = at::zeros_like(x), gv = at::zeros_like(v), gC = at::zeros_like(C), gF = at::zeros_like(F),
-         gtau = at::zeros_like(stress), gm = at::zeros_like(mass), gvol = at::zeros_like(vol);
+    at::Tensor gx = output_like<B>(x), gv = output_like<B>(v), gC = output_like<B>(C), gF = output_like<B>(F),
+         gtau = output_like<B>(stress), gm = output_like<B>(mass), gvol = output_like<B>(vol);
     if (n == 0) return {gx, gv, gC, gF, gtau, gm, gvol};
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
