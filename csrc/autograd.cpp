@@ -246,6 +246,75 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> substep_autograd(
   return {out[0], out[1], out[2], out[3]};
 }
 
+// ------------------------------------------------------------------------------------------------ substep_elastic
+
+using SubstepElasticSig = std::tuple<Tensor, Tensor, Tensor, Tensor>(
+    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
+    const Tensor&, const Tensor&, Floats, double, Ints, int64_t, double, Floats, double, double, Ints, Ints, bool,
+    int64_t);
+using SubstepElasticBackwardSig = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>(
+    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
+    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
+    const Tensor&, Floats, double, Ints, int64_t, double, Floats, double, double, Ints, Ints, bool, int64_t);
+
+struct SubstepElastic : torch::autograd::Function<SubstepElastic> {
+  static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& v, const Tensor& C,
+                               const Tensor& F, const Tensor& mu, const Tensor& lam, const Tensor& material,
+                               const Tensor& mass, const Tensor& vol, std::vector<double> origin, double dx,
+                               std::vector<int64_t> res, int64_t order, double dt, std::vector<double> gravity,
+                               double drag, double mass_threshold, std::vector<int64_t> wall_kind,
+                               std::vector<int64_t> wall_band, bool clamp, int64_t tiles) {
+    at::AutoDispatchBelowADInplaceOrView below;
+    auto out = MPMTORCH_OP(SubstepElasticSig, "mpmtorch::substep_elastic")
+                   .call(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                         mass_threshold, wall_kind, wall_band, clamp, tiles);
+    // Per step only x, v, C, F are new (v_new and C_new are the next step's v and C; mu, lam, material, mass and
+    // vol are the rollout's): 12 numbers per 2D particle-step, the stress is recomputed in the backward.
+    ctx->save_for_backward({x, v, C, F, mu, lam, material, mass, vol, std::get<1>(out), std::get<2>(out)});
+    auto& d = ctx->saved_data;
+    d["origin"] = origin;
+    d["dx"] = dx;
+    d["res"] = res;
+    d["order"] = order;
+    d["dt"] = dt;
+    d["gravity"] = gravity;
+    d["drag"] = drag;
+    d["mass_threshold"] = mass_threshold;
+    d["wall_kind"] = wall_kind;
+    d["wall_band"] = wall_band;
+    d["clamp"] = clamp;
+    d["tiles"] = tiles;
+    return {std::get<0>(out), std::get<1>(out), std::get<2>(out), std::get<3>(out)};
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const auto s = ctx->get_saved_variables();  // x, v, C, F, mu, lam, material, mass, vol, v_new, C_new
+    auto& d = ctx->saved_data;
+    auto g = MPMTORCH_OP(SubstepElasticBackwardSig, "mpmtorch::substep_elastic_backward")
+                 .call(cotangent(grads[0], s[0]), cotangent(grads[1], s[1]), cotangent(grads[2], s[2]),
+                       cotangent(grads[3], s[3]), s[9], s[10], s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8],
+                       d["origin"].toDoubleVector(), d["dx"].toDouble(), d["res"].toIntVector(), d["order"].toInt(),
+                       d["dt"].toDouble(), d["gravity"].toDoubleVector(), d["drag"].toDouble(),
+                       d["mass_threshold"].toDouble(), d["wall_kind"].toIntVector(), d["wall_band"].toIntVector(),
+                       d["clamp"].toBool(), d["tiles"].toInt());
+    // Inputs: x, v, C, F, mu, lam, material (no gradient), mass, vol, then 12 non-tensor arguments.
+    return with_nones({std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g),
+                       std::get<5>(g), Tensor(), std::get<6>(g), std::get<7>(g)},
+                      12);
+  }
+};
+
+std::tuple<Tensor, Tensor, Tensor, Tensor> substep_elastic_autograd(
+    const Tensor& x, const Tensor& v, const Tensor& C, const Tensor& F, const Tensor& mu, const Tensor& lam,
+    const Tensor& material, const Tensor& mass, const Tensor& vol, Floats origin, double dx, Ints res, int64_t order,
+    double dt, Floats gravity, double drag, double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp,
+    int64_t tiles) {
+  auto out = SubstepElastic::apply(x, v, C, F, mu, lam, material, mass, vol, origin.vec(), dx, res.vec(), order, dt,
+                                   gravity.vec(), drag, mass_threshold, wall_kind.vec(), wall_band.vec(), clamp,
+                                   tiles);
+  return {out[0], out[1], out[2], out[3]};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(mpmtorch, Autograd, m) {
@@ -254,6 +323,7 @@ TORCH_LIBRARY_IMPL(mpmtorch, Autograd, m) {
   m.impl("p2g_mass", &p2g_mass_autograd);
   m.impl("kirchhoff_stress", &kirchhoff_stress_autograd);
   m.impl("substep", &substep_autograd);
+  m.impl("substep_elastic", &substep_elastic_autograd);
 }
 
 }  // namespace mpmtorch

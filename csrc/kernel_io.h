@@ -18,6 +18,22 @@ struct ParticleInputs {
   int64_t n;     // N
 };
 
+// The built-in materials of a substep that evaluates its stress from F itself (substep_elastic): per-particle Lame
+// parameters and material ids. The substep op reads a stress tensor instead (ParticleInputs::tau).
+template <typename T>
+struct ElasticInputs {
+  const T* mu;               // [N]
+  const T* lam;              // [N]
+  const int32_t* material;   // [N] built-in material ids (mpmtorch/material.h)
+};
+
+// Gradients of the built-in stress w.r.t. its parameters, written by the substep_elastic backward.
+template <typename T>
+struct ElasticGrads {
+  T* mu;   // [N]
+  T* lam;  // [N]
+};
+
 // Gradients of P2G w.r.t. its particle inputs (outputs of the VJP).
 template <typename T, int D>
 struct P2GGrads {

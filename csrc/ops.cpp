@@ -100,4 +100,18 @@ TORCH_LIBRARY(mpmtorch, m) {
       "Tensor C_new, Tensor x, Tensor v, Tensor C, Tensor F, Tensor stress, Tensor mass, Tensor vol, float[] origin, float dx, int[] res, "
       "int order, float dt, float[] gravity, float drag, float mass_threshold, int[] wall_kind, int[] wall_band, "
       "bool clamp, int tiles=1) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  // substep with the built-in materials' Kirchhoff stress of F (the kirchhoff_stress op's) in place of a stress
+  // tensor: one op per step, and the backward saves no stress. Its backward returns (grad_x, grad_v, grad_C, grad_F,
+  // grad_mu, grad_lam, grad_mass, grad_vol).
+  m.def(
+      "substep_elastic(Tensor x, Tensor v, Tensor C, Tensor F, Tensor mu, Tensor lam, Tensor material, Tensor mass, "
+      "Tensor vol, float[] origin, float dx, int[] res, int order, float dt, float[] gravity, float drag, "
+      "float mass_threshold, int[] wall_kind, int[] wall_band, bool clamp, int tiles=1) "
+      "-> (Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "substep_elastic_backward(Tensor grad_x_new, Tensor grad_v_new, Tensor grad_C_new, Tensor grad_F_new, "
+      "Tensor v_new, Tensor C_new, Tensor x, Tensor v, Tensor C, Tensor F, Tensor mu, Tensor lam, Tensor material, "
+      "Tensor mass, Tensor vol, float[] origin, float dx, int[] res, int order, float dt, float[] gravity, "
+      "float drag, float mass_threshold, int[] wall_kind, int[] wall_band, bool clamp, int tiles=1) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }

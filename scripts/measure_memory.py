@@ -7,8 +7,10 @@ particles on a 64-cell grid, gravity, slip walls, dt = stable_dt). "stored" is t
 (deduplicated by data_ptr) of every tensor autograd saves during the forward rollout, captured with
 torch.autograd.graph.saved_tensors_hooks. With checkpoint_every = K, the forward stores only each segment's input
 state; the backward then recomputes one segment at a time, which holds K steps of the plain per-step storage on top
-("peak in backward" below is that sum: stored + K x plain bytes per step). The expected plain figure is 16 numbers
-per particle-step in 2D (x 2, v 2, C 4, F 4 and the stress 4): 64 B in float32, 128 B in float64.
+("peak in backward" below is that sum: stored + K x plain bytes per step). The expected plain figure is 12 numbers
+per particle-step in 2D (x 2, v 2, C 4, F 4; the stress is evaluated inside the substep op and recomputed in its
+backward): 48 B in float32, 96 B in float64 (16 numbers, 64 B and 128 B, with Simulator.fuse_stress = False, where
+the stress op's output is saved too).
 """
 
 from __future__ import annotations

@@ -279,6 +279,7 @@ OUTPUT_NAMES = {
     "p2g_mass": ("grid_mass",),
     "kirchhoff_stress": ("tau",),
     "substep": ("x_new", "v_new", "C_new", "F_new"),
+    "substep_elastic": ("x_new", "v_new", "C_new", "F_new"),
 }
 
 

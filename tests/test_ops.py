@@ -1,7 +1,7 @@
 """Correctness of the core ops: compiled kernels against their pure-torch twins, gradients, op registration,
 conservation and exactness properties, determinism across thread counts, materials and empty inputs.
 
-Ops: p2g, g2p, p2g_mass, kirchhoff_stress, substep, each reached through the public function
+Ops: p2g, g2p, p2g_mass, kirchhoff_stress, substep, substep_elastic, each reached through the public function
 (``mpmtorch.<op>(..., backend=...)``) and directly (``torch.ops.mpmtorch.<op>`` against ``mpmtorch.ops.reference.<op>``).
 """
 
@@ -35,7 +35,7 @@ from conftest import (
     random_xi,
 )
 
-OPS = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep"]
+OPS = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "substep_elastic"]
 ENTRIES = ["public", "ops"]
 GRIDS = {"small": GRID_SMALL, "odd": GRID_ODD}
 
@@ -46,6 +46,7 @@ DIFF_INPUTS = {
     "p2g_mass": ("x", "mass"),
     "kirchhoff_stress": ("F", "mu", "lam"),
     "substep": ("x", "v", "C", "F", "stress", "mass", "vol"),
+    "substep_elastic": ("x", "v", "C", "F", "mu", "lam", "mass", "vol"),
 }
 
 DT = 1e-3
@@ -72,20 +73,31 @@ def op_inputs(op: str, ps, grid: Grid, order: int, seed: int = 0, clamp: bool = 
     if op == "p2g_mass":
         return dict(x=ps.x, mass=ps.mass), (origin, dx, res, order)
     if op == "kirchhoff_stress":
-        # Every 4th F is inverted (det F < 0). Neo-Hookean is undefined for J <= 0 (tested separately), so those
-        # particles are fixed-corotated or fluid.
-        F = ps.F.clone()
-        F[::4, 0, :] = -F[::4, 0, :]
-        J = torch.linalg.det(F.double())
-        material = torch.where((ps.material == 1) & (J <= 0.05), (torch.arange(ps.n, device=F.device) % 2) * 2,
-                               ps.material)
-        return dict(F=F.contiguous(), mu=ps.mu, lam=ps.lam, material=material.to(torch.int32).contiguous()), ()
+        return _stress_inputs(ps), ()
+    if op == "substep_elastic":
+        w = SUBSTEP_WALLS
+        stress = _stress_inputs(ps)
+        return (dict(x=ps.x, v=ps.v, C=ps.C, F=stress["F"], mu=ps.mu, lam=ps.lam, material=stress["material"],
+                     mass=ps.mass, vol=ps.vol),
+                (origin, dx, res, order, DT, w["gravity"], w["drag"], w["mass_threshold"], w["wall_kind"],
+                 w["wall_band"], clamp, 1))
     if op == "substep":
         w = SUBSTEP_WALLS
         return (dict(x=ps.x, v=ps.v, C=ps.C, F=ps.F, stress=ps.stress, mass=ps.mass, vol=ps.vol),
                 (origin, dx, res, order, DT, w["gravity"], w["drag"], w["mass_threshold"], w["wall_kind"],
                  w["wall_band"], clamp, 1))
     raise AssertionError(op)
+
+
+def _stress_inputs(ps) -> dict:
+    """F, mu, lam and material ids for the stress: every 4th F is inverted (det F < 0). Neo-Hookean is undefined for
+    J <= 0 (tested separately), so those particles are fixed-corotated or fluid."""
+    F = ps.F.clone()
+    F[::4, 0, :] = -F[::4, 0, :]
+    J = torch.linalg.det(F.double())
+    material = torch.where((ps.material == 1) & (J <= 0.05), (torch.arange(ps.n, device=F.device) % 2) * 2,
+                           ps.material)
+    return dict(F=F.contiguous(), mu=ps.mu, lam=ps.lam, material=material.to(torch.int32).contiguous())
 
 
 def call(op: str, entry: str, backend: str, tensors: dict, params: tuple) -> tuple:
@@ -138,7 +150,7 @@ def test_compiled_matches_reference(op, entry, grid_name, kind, order, dtype, de
         assert_close(grad_c[name], grad_r[name], dtype, what=f"{op} grad_{name}")
 
 
-OUTPUTS = {"p2g": 2, "g2p": 2, "p2g_mass": 1, "kirchhoff_stress": 1, "substep": 4}
+OUTPUTS = {"p2g": 2, "g2p": 2, "p2g_mass": 1, "kirchhoff_stress": 1, "substep": 4, "substep_elastic": 4}
 
 
 @pytest.mark.parametrize("used", range(4))
@@ -593,6 +605,7 @@ def test_empty_input(op, dtype, backend, entry):
         "p2g_mass": [res],
         "kirchhoff_stress": [[0, 2, 2]],
         "substep": [[0, 2], [0, 2], [0, 2, 2], [0, 2, 2]],
+        "substep_elastic": [[0, 2], [0, 2], [0, 2, 2], [0, 2, 2]],
     }[op]
     assert [list(o.shape) for o in out] == expected_shapes
     for o in out:

@@ -100,16 +100,21 @@ def test_no_grad_rollout_keeps_nothing(checkpoint_every):
 
 
 def test_rollout_with_grad_keeps_only_particle_state():
-    """With gradients, each step saves its particle inputs (x, v, C, F, stress: 16 numbers per particle in 2D) and
-    nothing grid-sized; mass, volume and the Lame parameters are shared by every step."""
+    """With gradients, each step saves its particle inputs (x, v, C, F: 12 numbers per particle in 2D, the stress
+    being evaluated inside the substep op; 16 with the stress op's stress where the stress is not fused) and nothing
+    grid-sized; mass, volume and the Lame parameters are shared by every step."""
     p, _ = scene()
     sim = Simulator(GRID, dt=5e-4, gravity=(0, -9.8))
     steps = 40
     with SavedBytes() as saved:
         out = sim.rollout(p, steps)
     per_particle_step = saved.nbytes / (p.n * steps)
-    assert per_particle_step <= 16 * 8 * 1.05, per_particle_step  # float64
+    assert 12 * 8 <= per_particle_step <= 12 * 8 * 1.05, per_particle_step  # float64
     out.final.x.sum().backward()
+    sim.fuse_stress = False
+    with SavedBytes() as unfused:
+        sim.rollout(scene()[0], steps)
+    assert 16 * 8 <= unfused.nbytes / (p.n * steps) <= 16 * 8 * 1.05
     # Checkpointing every 10 steps keeps one state per segment (plus one segment while it is recomputed).
     p, _ = scene()
     with SavedBytes() as saved_ck:
@@ -149,8 +154,9 @@ def per_step_ops(sim, p, controls, grad: bool) -> tuple[Counter, int]:
 @pytest.mark.parametrize("grad", [False, True], ids=["no_grad", "grad"])
 def test_unused_features_cost_nothing(grad):
     """A Snow and a TorchStress material no particle uses, zero gravity and drag and an empty control schedule
-    dispatch exactly the ops of the plain scene per step (the kirchhoff_stress and fused substep ops, and with
-    gradients their backward ops) and save exactly the same bytes."""
+    dispatch exactly the ops of the plain scene per step (one substep_elastic op, the stress fused into the substep,
+    and with gradients its backward op; the kirchhoff_stress and substep ops with fuse_stress off) and save exactly
+    the same bytes."""
     p, _ = scene(requires_grad=False)
     plain = Simulator(GRID, [FixedCorotated()], dt=5e-4)
     declared = Simulator(GRID, [FixedCorotated(), Snow(), TorchStress(lambda F, mu, lam: 0 * F)], dt=5e-4,
@@ -159,17 +165,26 @@ def test_unused_features_cost_nothing(grad):
     ops_declared, bytes_declared = per_step_ops(declared, p, ControlSchedule({}, "add"), grad)
     assert ops_declared == ops_plain
     assert bytes_declared == bytes_plain
+    assert ops_plain["mpmtorch.substep_elastic.default"] == 5
+    if not grad:
+        assert sum(ops_plain.values()) == 5  # one fused op per step, nothing else
+    else:
+        assert ops_plain["mpmtorch.substep_elastic_backward.default"] == 5
+        print("ops per 5 steps with backward:", dict(ops_plain))
+    # Gravity and drag are parameters of the fused substep, not extra ops.
+    ops_gravity, _ = per_step_ops(Simulator(GRID, [FixedCorotated()], dt=5e-4, gravity=(0, -9.8), drag=1.0), p,
+                                  None, grad)
+    assert ops_gravity == ops_plain
+    plain.fuse_stress = declared.fuse_stress = False
+    ops_plain, bytes_plain = per_step_ops(plain, p, None, grad)
+    ops_declared, bytes_declared = per_step_ops(declared, p, ControlSchedule({}, "add"), grad)
+    assert ops_declared == ops_plain and bytes_declared == bytes_plain
     assert ops_plain["mpmtorch.kirchhoff_stress.default"] == 5 and ops_plain["mpmtorch.substep.default"] == 5
     if not grad:
         assert sum(ops_plain.values()) == 10  # one stress op and one fused substep op per step, nothing else
     else:
         assert ops_plain["mpmtorch.substep_backward.default"] == 5
         assert ops_plain["mpmtorch.kirchhoff_stress_backward.default"] == 5
-        print("ops per 5 steps with backward:", dict(ops_plain))
-    # Gravity and drag are parameters of the fused substep, not extra ops.
-    ops_gravity, _ = per_step_ops(Simulator(GRID, [FixedCorotated()], dt=5e-4, gravity=(0, -9.8), drag=1.0), p,
-                                  None, grad)
-    assert ops_gravity == ops_plain
 
 
 def test_plain_scene_has_no_plastic_state():
@@ -272,6 +287,6 @@ def test_step_benchmark_rows():
     for r in rows:
         assert keys <= set(r) and r["name"] == "step" and r["grid"] == 16 and r["threads"] == 1
         assert r["dtype"] == "float32" and r["n_particles"] > 0 and r["forward_backward_ms"] > 0
-        # 16 float32 numbers per particle-step are kept for backward (x, v, C, F, stress)
-        assert r["peak_mem_mb"] * 1e6 >= 64 * r["n_particles"] * r["steps"]
+        # 12 float32 numbers per particle-step are kept for backward (x, v, C, F; the stress is recomputed)
+        assert r["peak_mem_mb"] * 1e6 >= 48 * r["n_particles"] * r["steps"]
     assert "reference / compiled" in format_table(rows)

@@ -1,5 +1,7 @@
-// CPU kernels of the fused substep op (P2G -> grid update -> G2P -> advection and F update) and its backward op.
+// CPU kernels of the fused substep ops (P2G -> grid update -> G2P -> advection and F update) and their backward ops.
 // The backward recomputes the grid from the saved particle state instead of storing it (DESIGN.md, memory model).
+// substep reads each particle's Kirchhoff stress from a tensor; substep_elastic evaluates the built-in material of F
+// inside P2G (and its VJP inside the P2G VJP), so a step is one op and one autograd node and saves no stress.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -13,6 +15,7 @@
 #include "../kernel_args.h"
 #include "mpmtorch/advect.h"
 #include "mpmtorch/grid_update.h"
+#include "mpmtorch/material.h"
 #include "mpmtorch/transfer.h"
 #include "stencils_cpu.h"
 #include "strip_schedule.h"
@@ -65,19 +68,52 @@ void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
   });
 }
 
+// Where a substep's Kirchhoff stress comes from: the stress tensor (substep: ParticleInputs::tau), or the built-in
+// material of F evaluated here (substep_elastic: `elastic`). `keep`, where given, receives each particle's stress (the
+// backward reuses it in the P2G VJP instead of evaluating a 3D polar decomposition twice).
+template <typename T, int D>
+struct StressSource {
+  const T* tau = nullptr;
+  const ElasticInputs<T>* elastic = nullptr;
+  const T* F = nullptr;
+  T* keep = nullptr;
+  std::atomic<int64_t>* first_undefined = nullptr;  // the first particle whose built-in stress is undefined
+
+  Mat<T, D> at(int64_t p) const {
+    if (elastic == nullptr) return Mat<T, D>::load(tau + p * D * D);
+    Mat<T, D> t = Mat<T, D>::zero();
+    const int32_t id = elastic->material[p];
+    const bool ok = id >= 0 && id < kNumMaterials &&
+                    kirchhoff_stress<T>(id, Mat<T, D>::load(F + p * D * D), elastic->mu[p], elastic->lam[p], t);
+    if (!ok) record_first(*first_undefined, p);
+    if (keep != nullptr) t.store(keep + p * D * D);
+    return t;
+  }
+  // The status of an undefined built-in stress, as the stress op reports it (csrc/cpu/material_cpu.cpp).
+  Status status(int64_t n) const {
+    if (elastic == nullptr) return {};
+    const int64_t p = first_undefined->load();
+    if (p >= n) return {};
+    const bool valid_id = elastic->material[p] >= 0 && elastic->material[p] < kNumMaterials;
+    return valid_id ? Status::at(StatusKind::kUndefinedStress, StatusArg::kF, p)
+                    : Status::at(StatusKind::kInvalidMaterial, StatusArg::kMaterial, p);
+  }
+};
+
 // P2G and grid update into scratch grids; shared by the forward and the backward (which recomputes them). Only the
 // nodes in `nodes` (the rows the stencils touch) are zeroed and updated.
 template <typename T, int D, int Order>
-void build_grid(const ParticleInputs<T, D>& s, const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp,
-                const StripSchedule& schedule, const NodeRange& nodes, T dt, T* grid_mass, T* grid_mom, T* grid_v) {
+void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress, const GridSpec<T, D>& g,
+                const GridUpdateParams<T, D>& gp, const StripSchedule& schedule, const NodeRange& nodes, T dt,
+                T* grid_mass, T* grid_mom, T* grid_v) {
   zero_nodes(grid_mass, nodes, 1);
   zero_nodes(grid_mom, nodes, D);
   const T dinv = inertia_inv<T, D, Order>(g);
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> st;
     st.build(Vec<T, D>::load(s.x + p * D), g);
-    const Mat<T, D> A = affine_momentum(s.m[p], s.vol[p], Mat<T, D>::load(s.C + p * D * D),
-                                        Mat<T, D>::load(s.tau + p * D * D), dt, dinv);
+    const Mat<T, D> A =
+        affine_momentum(s.m[p], s.vol[p], Mat<T, D>::load(s.C + p * D * D), stress.at(p), dt, dinv);
     p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
   });
   at::parallel_for(nodes.begin, nodes.end, kNodeGrain, [&](int64_t begin, int64_t end) {
@@ -86,11 +122,11 @@ void build_grid(const ParticleInputs<T, D>& s, const GridSpec<T, D>& g, const Gr
   });
 }
 
-// The CPU kernels of the substep ops, as the backend policy of SubstepOps (csrc/glue/substep_ops.h).
-struct CpuSubstep : CpuBackend {
+// The forward of both substep ops; `elastic` null: the stress is s.tau.
 template <typename T, int D, int Order>
-static Status substep(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F, const GridSpec<T, D>& g,
-                      const GridUpdateParams<T, D>& gp, T dt, bool clamp, const SubstepOutputs<T, D>& out) {
+Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticInputs<T>* elastic,
+                       const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp, T dt, bool clamp,
+                       const SubstepOutputs<T, D>& out) {
   T *x_new = out.x, *v_new = out.v, *C_new = out.C, *F_new = out.F;
   Status st;
   RowRange touched;
@@ -103,7 +139,11 @@ static Status substep(const at::Tensor&, const ParticleInputs<T, D>& s, const T*
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
-  build_grid<T, D, Order>(s, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  std::atomic<int64_t> first_undefined{s.n};
+  const StressSource<T, D> stress{s.tau, elastic, F, nullptr, &first_undefined};
+  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  st = stress.status(s.n);
+  if (!st.ok()) return st;
 
   const T dinv = inertia_inv<T, D, Order>(g);
   const ClampBox<T, D, Order> box(g);
@@ -129,10 +169,13 @@ static Status substep(const at::Tensor&, const ParticleInputs<T, D>& s, const T*
   return bad < s.n ? Status::at(StatusKind::kNonFiniteOutput, StatusArg::kNone, bad) : Status{};
 }
 
+// The backward of both substep ops. `elastic` null: dL/dtau goes to out.tau; otherwise it is pulled back through the
+// built-in stress into gF and `elastic_grads` (out.tau unused).
 template <typename T, int D, int Order>
-static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F, const GridSpec<T, D>& g,
-                               const GridUpdateParams<T, D>& gp, T dt, bool clamp, const SubstepGradsIn<T, D>& gin,
-                               const T* v_new, const T* C_new, const P2GGrads<T, D>& out, T* gF) {
+Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const ElasticInputs<T>* elastic,
+                             const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp, T dt, bool clamp,
+                             const SubstepGradsIn<T, D>& gin, const T* v_new, const T* C_new,
+                             const P2GGrads<T, D>& out, T* gF, const ElasticGrads<T>& elastic_grads) {
   const T *gxn = gin.x, *gvn = gin.v, *gCn = gin.C, *gFn = gin.F;
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
   Status st;
@@ -142,11 +185,17 @@ static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s,
   const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
-  const GridScratch<T> scratch(size_t(nodes) * (2 + 4 * D));
+  const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;
+  const GridScratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
-  build_grid<T, D, Order>(s, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  T* const stress_kept = elastic != nullptr ? grid_mass + size_t(nodes) * (2 + 4 * D) : nullptr;
+  std::atomic<int64_t> first_undefined{s.n};
+  const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined};
+  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  st = stress.status(s.n);
+  if (!st.ok()) return st;
 
   const T dinv = inertia_inv<T, D, Order>(g);
   const ClampBox<T, D, Order> box(g);
@@ -191,7 +240,7 @@ static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s,
       Stencil<T, D, Order> st;
       st.build(Vec<T, D>::load(s.x + p * D), g);
       const Mat<T, D> Cp = Mat<T, D>::load(s.C + p * D * D);
-      const Mat<T, D> taup = Mat<T, D>::load(s.tau + p * D * D);
+      const Mat<T, D> taup = Mat<T, D>::load((elastic != nullptr ? stress_kept : s.tau) + p * D * D);
       const Mat<T, D> A = affine_momentum(s.m[p], s.vol[p], Cp, taup, dt, dinv);
       Vec<T, D> grad_x, grad_v;
       Mat<T, D> grad_A;
@@ -199,13 +248,25 @@ static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s,
       p2g_particle_vjp(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grad_grid_mass, grad_grid_mom,
                        grad_x, grad_v, grad_A, grad_m);
       const T s_tau = -dt * s.vol[p] * dinv;
+      Mat<T, D> grad_tau;
       for (int a = 0; a < D; ++a) {
         gx[p * D + a] += grad_x[a];
         gv[p * D + a] = grad_v[a];
         for (int b = 0; b < D; ++b) {
           gC[(p * D + a) * D + b] = s.m[p] * grad_A.m[a][b];
-          gtau[(p * D + a) * D + b] = s_tau * grad_A.m[a][b];
+          grad_tau.m[a][b] = s_tau * grad_A.m[a][b];
         }
+      }
+      if (elastic == nullptr) {
+        grad_tau.store(gtau + p * D * D);
+      } else {
+        // dL/dF gets the stress's pull-back added to the F-update's (stored by the pass above), in the order
+        // autograd adds the stress op's and the substep op's dL/dF: the same bits as the two ops.
+        Mat<T, D> grad_F_stress;
+        kirchhoff_stress_vjp<T>(elastic->material[p], Mat<T, D>::load(F + p * D * D), elastic->mu[p],
+                                elastic->lam[p], grad_tau, grad_F_stress, elastic_grads.mu[p], elastic_grads.lam[p]);
+        for (int a = 0; a < D; ++a)
+          for (int b = 0; b < D; ++b) gF[(p * D + a) * D + b] += grad_F_stress.m[a][b];
       }
       gm[p] = grad_m + frobenius_dot(grad_A, Cp);
       gvol[p] = -dt * dinv * frobenius_dot(grad_A, taup);
@@ -214,6 +275,40 @@ static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s,
   return st;
 }
 
+// The CPU kernels of the substep ops, as the backend policy of SubstepOps (csrc/glue/substep_ops.h).
+struct CpuSubstep : CpuBackend {
+  static constexpr bool kFusedStress = true;  // substep_elastic runs as one kernel (see SubstepOps)
+
+  template <typename T, int D, int Order>
+  static Status substep(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F, const GridSpec<T, D>& g,
+                        const GridUpdateParams<T, D>& gp, T dt, bool clamp, const SubstepOutputs<T, D>& out) {
+    return substep_forward<T, D, Order>(s, F, nullptr, g, gp, dt, clamp, out);
+  }
+
+  template <typename T, int D, int Order>
+  static Status substep_elastic(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F,
+                                const ElasticInputs<T>& elastic, const GridSpec<T, D>& g,
+                                const GridUpdateParams<T, D>& gp, T dt, bool clamp, const SubstepOutputs<T, D>& out) {
+    return substep_forward<T, D, Order>(s, F, &elastic, g, gp, dt, clamp, out);
+  }
+
+  template <typename T, int D, int Order>
+  static Status substep_backward(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F,
+                                 const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp, T dt, bool clamp,
+                                 const SubstepGradsIn<T, D>& gin, const T* v_new, const T* C_new,
+                                 const P2GGrads<T, D>& out, T* gF) {
+    return substep_backward_impl<T, D, Order>(s, F, nullptr, g, gp, dt, clamp, gin, v_new, C_new, out, gF, {});
+  }
+
+  template <typename T, int D, int Order>
+  static Status substep_elastic_backward(const at::Tensor&, const ParticleInputs<T, D>& s, const T* F,
+                                         const ElasticInputs<T>& elastic, const GridSpec<T, D>& g,
+                                         const GridUpdateParams<T, D>& gp, T dt, bool clamp,
+                                         const SubstepGradsIn<T, D>& gin, const T* v_new, const T* C_new,
+                                         const P2GGrads<T, D>& out, T* gF, const ElasticGrads<T>& elastic_grads) {
+    return substep_backward_impl<T, D, Order>(s, F, &elastic, g, gp, dt, clamp, gin, v_new, C_new, out, gF,
+                                              elastic_grads);
+  }
 };
 
 }  // namespace

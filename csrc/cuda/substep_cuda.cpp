@@ -24,6 +24,8 @@ struct Grids {
 };
 
 struct CudaSubstep : CudaBackend {
+  // substep_elastic runs the stress op's kernel, then the substep's (csrc/glue/substep_ops.h).
+  static constexpr bool kFusedStress = false;
   template <typename T, int D, int Order>
   static Grids build_grid(const at::Tensor& x, const ParticleInputs<T, D>& in, const CellOrder& cells,
                           const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp, T dt) {

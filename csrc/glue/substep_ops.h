@@ -4,12 +4,16 @@
 //   B::guard(x)
 //   B::substep<T, D, O>(x, in, F, g, gp, dt, clamp, out) -> Status
 //   B::substep_backward<T, D, O>(x, in, F, g, gp, dt, clamp, gin, v_new, C_new, out, gF) -> Status
+//   B::kFusedStress, and where true B::substep_elastic<T, D, O>(x, in, F, elastic, g, gp, dt, clamp, out) and
+//   B::substep_elastic_backward<T, D, O>(x, in, F, elastic, g, gp, dt, clamp, gin, v_new, C_new, out, gF, egrads)
+//   (in.tau null: the stress is the built-in materials' of F, evaluated in the kernel)
 // with `out` / `gF` zero-initialised for the backward unless B::kWritesEveryOutput (then uninitialised: B writes
 // every element). The forward reports a non-finite output as kNonFiniteOutput with the particle index; which output
 // (v', C' or F') is decided here, once.
 #pragma once
 
 #include <ATen/ATen.h>
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/library.h>
 
 #include <tuple>
@@ -92,6 +96,50 @@ inline void check_substep_inputs(const char* op, const at::Tensor& x, const at::
                                  const at::Tensor& vol, int64_t D) {
   check_transfer_inputs(op, x, v, C, tau, m, vol, D);
   check_particles(op, "F", F, x.size(0), {D, D}, x);
+}
+
+// substep_elastic's inputs: the substep's without a stress, and the built-in materials' (checked as the stress op
+// checks them).
+inline void check_substep_elastic_inputs(const char* op, const at::Tensor& x, const at::Tensor& v,
+                                         const at::Tensor& C, const at::Tensor& F, const at::Tensor& mu,
+                                         const at::Tensor& lam, const at::Tensor& material, const at::Tensor& m,
+                                         const at::Tensor& vol, int64_t D) {
+  check_substep_inputs(op, x, v, C, F, F, m, vol, D);  // F stands in for the stress: the same [N, D, D] rule
+  check_material_inputs(op, F, mu, lam, material);
+}
+
+template <typename T>
+ElasticInputs<T> elastic_inputs(const at::Tensor& mu, const at::Tensor& lam, const at::Tensor& material) {
+  return {mu.data_ptr<T>(), lam.data_ptr<T>(), material.data_ptr<int32_t>()};
+}
+
+// The tensor an op's error names for a status argument (the stress's F or material ids; x otherwise).
+inline const at::Tensor& status_tensor(const Status& st, const at::Tensor& x, const at::Tensor& F,
+                                       const at::Tensor& material) {
+  return st.argument == StatusArg::kF ? F : st.argument == StatusArg::kMaterial ? material : x;
+}
+
+// The stress op and its backward through the dispatcher (below autograd: the calling op's backend kernels), for a
+// backend without a fused substep_elastic kernel (B::kFusedStress false).
+inline at::Tensor call_stress(const at::Tensor& F, const at::Tensor& mu, const at::Tensor& lam,
+                              const at::Tensor& material) {
+  static const auto op = c10::Dispatcher::singleton()
+                             .findSchemaOrThrow("mpmtorch::kirchhoff_stress", "")
+                             .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                               const at::Tensor&)>();
+  return op.call(F, mu, lam, material);
+}
+
+inline std::tuple<at::Tensor, at::Tensor, at::Tensor> call_stress_backward(const at::Tensor& grad_tau,
+                                                                           const at::Tensor& F, const at::Tensor& mu,
+                                                                           const at::Tensor& lam,
+                                                                           const at::Tensor& material) {
+  static const auto op = c10::Dispatcher::singleton()
+                             .findSchemaOrThrow("mpmtorch::kirchhoff_stress_backward", "")
+                             .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
+                                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                 const at::Tensor&)>();
+  return op.call(grad_tau, F, mu, lam, material);
 }
 
 template <typename B>
@@ -181,9 +229,122 @@ struct SubstepOps {
     return {gx, gv, gC, gF, gtau, gm, gvol};
   }
 
+  // substep with the built-in materials' stress of F (mpmtorch/material.h) in place of a stress tensor. With
+  // B::kFusedStress the stress is evaluated inside B's substep kernel; otherwise the stress op's and the substep op's
+  // kernels run one after the other (the same results).
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> substep_elastic(
+      const at::Tensor& x, const at::Tensor& v, const at::Tensor& C, const at::Tensor& F, const at::Tensor& mu,
+      const at::Tensor& lam, const at::Tensor& material, const at::Tensor& mass, const at::Tensor& vol,
+      c10::ArrayRef<double> origin, double dx, c10::ArrayRef<int64_t> res, int64_t order, double dt,
+      c10::ArrayRef<double> gravity, double drag, double mass_threshold, c10::ArrayRef<int64_t> wall_kind,
+      c10::ArrayRef<int64_t> wall_band, bool clamp, int64_t tiles) {
+    const char* op = "mpmtorch.substep_elastic";
+    thread_status() = Status{};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
+    const int64_t D = check_positions(op, x);
+    check_substep_elastic_inputs(op, x, v, C, F, mu, lam, material, mass, vol, D);
+    a.check(op, D);
+    if constexpr (!B::kFusedStress) {
+      return substep(x, v, C, F, call_stress(F, mu, lam, material), mass, vol, origin, dx, res, order, dt, gravity,
+                     drag, mass_threshold, wall_kind, wall_band, clamp, tiles);
+    } else {
+      const auto guard = B::guard(x);
+      auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C),
+           F_new = at::empty_like(F);
+      if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
+      dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
+        using T = typename decltype(types)::scalar_t;
+        constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+        check_tiles<T, kO>(op, a, x);
+        const auto g = a.template grid<T, kD>(op);
+        const SubstepOutputs<T, kD> out{x_new.data_ptr<T>(), v_new.data_ptr<T>(), C_new.data_ptr<T>(),
+                                        F_new.data_ptr<T>()};
+        ParticleInputs<T, kD> in = particle_inputs<T, kD>(x, v, C, F, mass, vol);
+        in.tau = nullptr;  // evaluated from F in the kernel
+        Status st = allocate(op, [&] {
+          return B::template substep_elastic<T, kD, kO>(x, in, F.data_ptr<T>(), elastic_inputs<T>(mu, lam, material),
+                                                        g, a.template grid_update<T, kD>(), static_cast<T>(dt),
+                                                        clamp, out);
+        });
+        if (st.kind == StatusKind::kNonFiniteOutput) {
+          const int64_t p = st.index;
+          st.argument = !v_new[p].isfinite().all().item<bool>()   ? StatusArg::kVNew
+                        : !C_new[p].isfinite().all().item<bool>() ? StatusArg::kCNew
+                                                                  : StatusArg::kFNew;
+        }
+        raise_if_failed(op, st, status_tensor(st, x, F, material));
+      });
+      return {x_new, v_new, C_new, F_new};
+    }
+  }
+
+  // The backward of substep_elastic: (dL/dx, dL/dv, dL/dC, dL/dF, dL/dmu, dL/dlam, dL/dmass, dL/dvol); dL/dF sums
+  // the F update's and the stress's pull-backs.
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+  substep_elastic_backward(const at::Tensor& grad_x_new, const at::Tensor& grad_v_new, const at::Tensor& grad_C_new,
+                           const at::Tensor& grad_F_new, const at::Tensor& v_new, const at::Tensor& C_new,
+                           const at::Tensor& x, const at::Tensor& v, const at::Tensor& C, const at::Tensor& F,
+                           const at::Tensor& mu, const at::Tensor& lam, const at::Tensor& material,
+                           const at::Tensor& mass, const at::Tensor& vol, c10::ArrayRef<double> origin, double dx,
+                           c10::ArrayRef<int64_t> res, int64_t order, double dt, c10::ArrayRef<double> gravity,
+                           double drag, double mass_threshold, c10::ArrayRef<int64_t> wall_kind,
+                           c10::ArrayRef<int64_t> wall_band, bool clamp, int64_t tiles) {
+    const char* op = "mpmtorch.substep_elastic_backward";
+    thread_status() = Status{};
+    const SubstepArgs a{origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp, tiles};
+    const int64_t D = check_positions(op, x);
+    check_substep_elastic_inputs(op, x, v, C, F, mu, lam, material, mass, vol, D);
+    a.check(op, D);
+    if constexpr (!B::kFusedStress) {
+      const at::Tensor tau = call_stress(F, mu, lam, material);
+      auto [gx, gv, gC, gF, gtau, gm, gvol] =
+          substep_backward(grad_x_new, grad_v_new, grad_C_new, grad_F_new, v_new, C_new, x, v, C, F, tau, mass, vol,
+                           origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band, clamp,
+                           tiles);
+      auto [gF_stress, gmu, glam] = call_stress_backward(gtau, F, mu, lam, material);
+      return {gx, gv, gC, gF + gF_stress, gmu, glam, gm, gvol};
+    } else {
+      const int64_t n = x.size(0);
+      const auto gxn = grad_x_new.contiguous(), gvn = grad_v_new.contiguous(), gCn = grad_C_new.contiguous(),
+                 gFn = grad_F_new.contiguous();
+      check_particles(op, "grad_x_new", gxn, n, {D}, x);
+      check_particles(op, "grad_v_new", gvn, n, {D}, x);
+      check_particles(op, "grad_C_new", gCn, n, {D, D}, x);
+      check_particles(op, "grad_F_new", gFn, n, {D, D}, x);
+      check_particles(op, "v_new", v_new, n, {D}, x);
+      check_particles(op, "C_new", C_new, n, {D, D}, x);
+      const auto guard = B::guard(x);
+      at::Tensor gx = output_like<B>(x), gv = output_like<B>(v), gC = output_like<B>(C), gF = output_like<B>(F),
+                 gmu = output_like<B>(mu), glam = output_like<B>(lam), gm = output_like<B>(mass),
+                 gvol = output_like<B>(vol);
+      if (n == 0) return {gx, gv, gC, gF, gmu, glam, gm, gvol};
+      dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
+        using T = typename decltype(types)::scalar_t;
+        constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
+        check_tiles<T, kO>(op, a, x);
+        const auto g = a.template grid<T, kD>(op);
+        const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
+        const P2GGrads<T, kD> out{gx.data_ptr<T>(), gv.data_ptr<T>(), gC.data_ptr<T>(),
+                                  nullptr,          gm.data_ptr<T>(), gvol.data_ptr<T>()};
+        ParticleInputs<T, kD> in = particle_inputs<T, kD>(x, v, C, F, mass, vol);
+        in.tau = nullptr;
+        const Status st = allocate(op, [&] {
+          return B::template substep_elastic_backward<T, kD, kO>(
+              x, in, F.data_ptr<T>(), elastic_inputs<T>(mu, lam, material), g, a.template grid_update<T, kD>(),
+              static_cast<T>(dt), clamp, gin, v_new.data_ptr<T>(), C_new.data_ptr<T>(), out, gF.data_ptr<T>(),
+              ElasticGrads<T>{gmu.data_ptr<T>(), glam.data_ptr<T>()});
+        });
+        raise_if_failed(op, st, status_tensor(st, x, F, material));
+      });
+      return {gx, gv, gC, gF, gmu, glam, gm, gvol};
+    }
+  }
+
   static void register_impls(torch::Library& m) {
     m.impl("substep", &substep);
     m.impl("substep_backward", &substep_backward);
+    m.impl("substep_elastic", &substep_elastic);
+    m.impl("substep_elastic_backward", &substep_elastic_backward);
   }
 };
 

@@ -7,7 +7,7 @@ batched cotangents). Registered with ``torch.library.register_vmap`` by :func:`r
 
 The rules, by what an op computes:
   - kirchhoff_stress (and its backward): per particle, so a batch of B is one call over B N particles (exact).
-  - substep (and its backward): mapped onto the batched-scene layout (mpmtorch.BatchedScenes): the B copies of the
+  - substep and substep_elastic (and their backward ops): mapped onto the batched-scene layout (mpmtorch.BatchedScenes): the B copies of the
     scene are laid back to back along axis 0 of one grid with ``tiles`` multiplied by B, their positions shifted by
     b res[0] dx; one kernel call per step for the whole batch. Agrees with a loop to round-off (the shifted
     positions round in the last bits).
@@ -109,6 +109,9 @@ def register() -> None:
         "kirchhoff_stress_backward": _stress_rule(ops.kirchhoff_stress_backward.default, 5),
         "substep": _tiled_rule(ops.substep.default, 7, x_index=0, shift_outputs=(0,)),
         "substep_backward": _tiled_rule(ops.substep_backward.default, 13, x_index=6, shift_outputs=()),
+        "substep_elastic": _tiled_rule(ops.substep_elastic.default, 9, x_index=0, shift_outputs=(0,)),
+        "substep_elastic_backward": _tiled_rule(ops.substep_elastic_backward.default, 15, x_index=6,
+                                                shift_outputs=()),
         "p2g": _loop_rule(ops.p2g.default, 6),
         "p2g_backward": _loop_rule(ops.p2g_backward.default, 8),
         "g2p": _loop_rule(ops.g2p.default, 2),

@@ -34,7 +34,8 @@ from . import extension as _extension
 from . import reference
 from .params import GridSpec, GridUpdate, SubstepParams, check_dt, check_tiles
 
-__all__ = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "substep_with", "BACKENDS"]
+__all__ = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "substep_with", "substep_elastic",
+           "substep_elastic_with", "BACKENDS"]
 
 BACKENDS = ("compiled", "reference")
 DIMS = (2, 3)
@@ -100,13 +101,18 @@ def _cotangent(g, like):
     return torch.zeros_like(like) if g is None else g.contiguous()
 
 
-# name -> (backward op, its tensor arguments from (cotangents, inputs, outputs), how many inputs get a gradient)
+# name -> (backward op, its tensor arguments from (cotangents, inputs, outputs), how many inputs get a gradient: the
+# first k, or a function placing the backward op's outputs at their inputs)
 _BACKWARDS = {
     "p2g": ("p2g_backward", lambda g, i, o: (_cotangent(g[0], o[0]), _cotangent(g[1], o[1]), *i), 6),
     "g2p": ("g2p_backward", lambda g, i, o: (_cotangent(g[0], o[0]), _cotangent(g[1], o[1]), *i), 2),
     "p2g_mass": ("p2g_mass_backward", lambda g, i, o: (_cotangent(g[0], o[0]), *i), 2),
     "kirchhoff_stress": ("kirchhoff_stress_backward", lambda g, i, o: (_cotangent(g[0], o[0]), *i), 3),
     "substep": ("substep_backward", lambda g, i, o: (*(_cotangent(c, t) for c, t in zip(g, o)), o[1], o[2], *i), 7),
+    # inputs x, v, C, F, mu, lam, material (no gradient), mass, vol
+    "substep_elastic": ("substep_elastic_backward",
+                        lambda g, i, o: (*(_cotangent(c, t) for c, t in zip(g, o)), o[1], o[2], *i),
+                        lambda g: (*g[:6], None, *g[6:])),
 }
 
 
@@ -141,7 +147,8 @@ class _FuncTorchOp(torch.autograd.Function):
             op = _OPS[backward_name] = getattr(torch.ops.mpmtorch, backward_name).default
         g = op(*build(grads, inputs, outputs), *ctx.tail)
         g = g if isinstance(g, tuple) else (g,)
-        return (None, None, *g[:n_grads], *([None] * (ctx.n_tensors - n_grads)), *([None] * len(ctx.tail)))
+        g = n_grads(g) if callable(n_grads) else g[:n_grads]
+        return (None, None, *g, *([None] * (ctx.n_tensors - len(g))), *([None] * len(ctx.tail)))
 
 
 # --------------------------------------------------------------------------------------------------- fake kernels
@@ -210,6 +217,19 @@ def register() -> None:
         _same_device("substep_backward", x=x, gx=gx, gv=gv, gC=gC, gF=gF, v_new=v_new, C_new=C_new, v=v, C=C, F=F, stress=stress, mass=mass, vol=vol)
         return (torch.empty_like(x), torch.empty_like(v), torch.empty_like(C), torch.empty_like(F),
                 torch.empty_like(stress), torch.empty_like(mass), torch.empty_like(vol))
+
+
+    @torch.library.register_fake("mpmtorch::substep_elastic")
+    def _(x, v, C, F, mu, lam, material, mass, vol, *args):
+        _same_device("substep_elastic", x=x, v=v, C=C, F=F, mu=mu, lam=lam, material=material, mass=mass, vol=vol)
+        return torch.empty_like(x), torch.empty_like(v), torch.empty_like(C), torch.empty_like(F)
+
+    @torch.library.register_fake("mpmtorch::substep_elastic_backward")
+    def _(gx, gv, gC, gF, v_new, C_new, x, v, C, F, mu, lam, material, mass, vol, *args):
+        _same_device("substep_elastic_backward", x=x, gx=gx, gv=gv, gC=gC, gF=gF, v_new=v_new, C_new=C_new, v=v,
+                     C=C, F=F, mu=mu, lam=lam, material=material, mass=mass, vol=vol)
+        return (torch.empty_like(x), torch.empty_like(v), torch.empty_like(C), torch.empty_like(F),
+                torch.empty_like(mu), torch.empty_like(lam), torch.empty_like(mass), torch.empty_like(vol))
 
 
 class StressFunction:
@@ -281,6 +301,16 @@ def p2g_mass(x, mass, origin, dx, res, order: int = 2, *, backend: str = "compil
     return reference.p2g_mass(x, mass, *grid.args())
 
 
+def _check_materials(op: str, F, mu, lam, material) -> None:
+    n = F.shape[0]
+    _check_tensor(op, "mu", mu, (n,), F)
+    _check_tensor(op, "lam", lam, (n,), F)
+    if not isinstance(material, torch.Tensor) or material.dtype != torch.int32:
+        raise TypeError(f"{op}: material must be an int32 tensor of material ids")
+    if tuple(material.shape) != (n,) or material.device != F.device or not material.is_contiguous():
+        raise ValueError(f"{op}: material must be a contiguous [{n}] tensor on {F.device}")
+
+
 def kirchhoff_stress(F, mu, lam, material, *, backend: str = "compiled"):
     """Kirchhoff stress tau = P F^T [N, D, D] of the built-in materials, D = 2 or 3 (from F.shape[1]).
 
@@ -294,13 +324,7 @@ def kirchhoff_stress(F, mu, lam, material, *, backend: str = "compiled"):
         got = tuple(F.shape) if isinstance(F, torch.Tensor) else type(F).__name__
         raise ValueError(f"{op}: F must be a tensor of shape [N, 2, 2] or [N, 3, 3], got {got}")
     _check_tensor(op, "F", F, F.shape)
-    n = F.shape[0]
-    _check_tensor(op, "mu", mu, (n,), F)
-    _check_tensor(op, "lam", lam, (n,), F)
-    if not isinstance(material, torch.Tensor) or material.dtype != torch.int32:
-        raise TypeError(f"{op}: material must be an int32 tensor of material ids")
-    if tuple(material.shape) != (n,) or material.device != F.device or not material.is_contiguous():
-        raise ValueError(f"{op}: material must be a contiguous [{n}] tensor on {F.device}")
+    _check_materials(op, F, mu, lam, material)
     if backend == "compiled":
         return _compiled("kirchhoff_stress", dict(F=F, mu=mu, lam=lam, material=material), ())
     return reference.kirchhoff_stress(F, mu, lam, material)
@@ -335,3 +359,33 @@ def substep_with(x, v, C, F, stress, mass, vol, params: SubstepParams, *, backen
     if backend == "compiled":
         return _compiled("substep", dict(x=x, v=v, C=C, F=F, stress=stress, mass=mass, vol=vol), params.args())
     return reference.substep(x, v, C, F, stress, mass, vol, *params.args())
+
+
+def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                    mass_threshold, wall_kind, wall_band, clamp, tiles: int = 1, *, backend: str = "compiled"):
+    """:func:`substep` with the built-in materials' Kirchhoff stress of F (:func:`kirchhoff_stress`'s, from mu, lam
+    and the int32 material ids [N]) in place of a stress tensor: ``substep(x, v, C, F, kirchhoff_stress(F, mu, lam,
+    material), mass, vol, ...)`` as one op. The compiled CPU kernel evaluates the stress inside P2G and its VJP inside
+    the P2G VJP, so a step is one op and one autograd node and its backward saves no stress (x, v, C, F only). The
+    same numbers as the two ops (to the bit on the CPU). Differentiable in x, v, C, F, mu, lam, mass and vol.
+    """
+    op = "mpmtorch.substep_elastic"
+    _check_backend(op, backend)
+    n, D = _check_positions(op, x)
+    grid = GridSpec.checked(op, origin, dx, res, order, D)
+    params = SubstepParams(grid, GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D),
+                           bool(clamp), check_tiles(op, tiles, grid.res, grid.order))
+    for name, t, shape in (("v", v, (n, D)), ("C", C, (n, D, D)), ("F", F, (n, D, D)), ("mass", mass, (n,)),
+                           ("vol", vol, (n,))):
+        _check_tensor(op, name, t, shape, x)
+    _check_materials(op, F, mu, lam, material)
+    return substep_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params, backend=backend)
+
+
+def substep_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params: SubstepParams, *,
+                         backend: str = "compiled"):
+    """:func:`substep_elastic` with its scalars as one checked :class:`SubstepParams` (see :func:`substep_with`)."""
+    if backend == "compiled":
+        return _compiled("substep_elastic", dict(x=x, v=v, C=C, F=F, mu=mu, lam=lam, material=material, mass=mass,
+                                                 vol=vol), params.args())
+    return reference.substep_elastic(x, v, C, F, mu, lam, material, mass, vol, *params.args())

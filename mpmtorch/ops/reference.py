@@ -26,6 +26,7 @@ from . import errors, rotation
 from .stencil import margins, width
 
 __all__ = [
+    "substep_elastic",
     "bspline_weights",
     "p2g",
     "g2p",
@@ -294,3 +295,11 @@ def substep(x, v, C, F, stress, mass, vol, origin, dx, res, order, dt, gravity, 
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
     F_new = (eye + dt * C_new) @ F
     return x_new, v_new, C_new, F_new
+
+
+def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                    mass_threshold, wall_kind, wall_band, clamp, tiles=1):
+    """:func:`substep` with the built-in materials' stress of F (:func:`kirchhoff_stress`), the twin of the fused
+    compiled op."""
+    return substep(x, v, C, F, kirchhoff_stress(F, mu, lam, material), mass, vol, origin, dx, res, order, dt, gravity,
+                   drag, mass_threshold, wall_kind, wall_band, clamp, tiles)

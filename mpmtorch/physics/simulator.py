@@ -47,7 +47,7 @@ from ..ops.extension import require
 from .grid import Grid, Wall, Walls
 from .materials import FixedCorotated, Material, lame_parameters
 from ..ops.errors import NonFiniteInputError, NonFiniteOutputError, OpError, OutOfGridError
-from ..ops.functions import BACKENDS, StressFunction, substep_with
+from ..ops.functions import BACKENDS, StressFunction, substep_elastic_with, substep_with
 from ..ops.params import SubstepParams
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
@@ -223,6 +223,10 @@ class Simulator(nn.Module):
     ``sim.parameters()`` holds the parameters of nn.Module materials (e.g. the network of a torch-stress material);
     ``state_dict()`` holds them and the scene constants (extra state), and ``load_state_dict`` restores both.
     """
+
+    # Whether the compiled stress runs inside the substep op where the scene allows it (see :meth:`step`). A switch
+    # for comparisons (tests, benchmarks): both settings give the same bits.
+    fuse_stress: bool = True
 
     def __init__(self, grid: Grid, materials: Sequence[Material] = (), dt: float = 1e-4,
                  gravity: Sequence[float] = (0.0, 0.0), drag: float = 0.0, walls: Optional[Walls] = None,
@@ -468,16 +472,23 @@ class Simulator(nn.Module):
 
     def step(self, state: State, body: Body) -> State:
         """Advance one step: stress, fused substep, then the materials' projection and F reset hooks. Controls act
-        on the state before it (see :meth:`rollout`)."""
+        on the state before it (see :meth:`rollout`). Where every particle's stress is a compiled material's and
+        none hardens (the stress is a function of F, mu, lam alone), the stress runs inside the substep op
+        (``substep_elastic``: one op and autograd node per step, no stress saved for the backward; the same bits as
+        the stress op followed by the substep op, which :attr:`fuse_stress` = False restores)."""
         F = state.F
-        tau = self.stress(F, state.plastic, body)
         params = body.substep_params
         if params is None:
             params = body.substep_params = SubstepParams.build(
                 self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
                 body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self._tiles)
-        x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
-                                      backend=self.backend)
+        if self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups):
+            x, v, C, F_new = substep_elastic_with(state.x, state.v, state.C, F, body.mu, body.lam,
+                                                  body.kernel_material, body.mass, body.vol, params)
+        else:
+            tau = self.stress(F, state.plastic, body)
+            x, v, C, F_new = substep_with(state.x, state.v, state.C, F, tau, body.mass, body.vol, params,
+                                          backend=self.backend)
         plastic = state.plastic
         if body.project_groups:
             plastic = dict(plastic)

@@ -1,0 +1,151 @@
+"""The stress fused into the substep (the substep_elastic op, issue #12): a rollout with the built-in materials runs
+one op per step whose kernel evaluates the stress of F inside P2G and pulls dL/dtau back through it inside the P2G
+VJP. It must give what the stress op followed by the substep op gives (Simulator.fuse_stress = False), in 2D and 3D,
+forward and gradients, report an undefined stress as the stress op does, and gradcheck in float64 in 3D (the 2D
+op is in the generic op tests of test_ops.py).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import mpmtorch
+from mpmtorch import FControl, FixedCorotated, Fluid, Grid, NeoHookean, Particles, Simulator, SimulationError
+from mpmtorch.ops import reference
+from mpmtorch.ops.errors import InvalidMaterialError, UndefinedStressError
+from mpmtorch.ops.params import SubstepParams
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+F64 = torch.float64
+
+
+def body(dim: int, dtype, n: int = 150, seed: int = 0) -> tuple[Grid, Particles]:
+    """A squashed elastic blob of three materials (fixed-corotated, neo-Hookean, fluid) with random v, C, F."""
+    grid = Grid.square(16) if dim == 2 else Grid.cube(12)
+    gen = torch.Generator().manual_seed(seed)
+    x = 0.5 + 0.18 * (torch.rand(n, dim, generator=gen, dtype=F64) - 0.5)
+    p = Particles.uniform(x.to(dtype), 1.0, grid.dx ** dim / 2 ** dim, 2e3, 0.3)
+    p.material = torch.arange(n) % 3
+    p.v = (0.3 * torch.randn(n, dim, generator=gen, dtype=F64)).to(dtype)
+    p.C = (0.5 * torch.randn(n, dim, dim, generator=gen, dtype=F64)).to(dtype)
+    p.F = (torch.eye(dim, dtype=F64) + 0.05 * torch.randn(n, dim, dim, generator=gen, dtype=F64)).to(dtype)
+    return grid, p
+
+
+def loss_and_grads(sim: Simulator, p: Particles, steps: int):
+    """A loss of the final state and its gradients w.r.t. the initial x, E, nu, mass and a step-2 F control."""
+    leaves = {k: getattr(p, k).detach().clone().requires_grad_(True) for k in ("x", "E", "nu", "mass")}
+    q = Particles(**{k: getattr(p, k) for k in ("x", "mass", "vol", "E", "nu", "material")})
+    for k, t in leaves.items():
+        setattr(q, k, t)
+    q.v, q.C, q.F = p.v, p.C, p.F
+    dim = p.x.shape[1]
+    U = torch.zeros(p.n, dim, dim, dtype=p.x.dtype, requires_grad=True)
+    final = sim.rollout(q, steps, FControl({2: U}, mode="add")).final
+    loss = (final.x * torch.linspace(0.5, 1.5, dim, dtype=p.x.dtype)).square().sum() + final.F.square().sum()
+    grads = torch.autograd.grad(loss, [*leaves.values(), U])
+    return final, loss.detach(), dict(zip([*leaves, "U"], grads))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
+def test_fused_rollout_matches_stress_then_substep(dim, dtype):
+    grid, p = body(dim, dtype)
+    sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0, -9.8, 0.0)[:dim],
+                    dt_policy="ignore")
+    fused = loss_and_grads(sim, p, 12)
+    sim.fuse_stress = False
+    unfused = loss_and_grads(sim, p, 12)
+    # The same operations in the same order: equal up to the compiler's FMA contraction (exact at the baseline
+    # level; the avx2 level contracts the two paths' expressions a little differently).
+    rtol, atol = (1e-5, 1e-7) if dtype == torch.float32 else (1e-12, 1e-15)
+    for a, b in zip((fused[0].x, fused[0].F), (unfused[0].x, unfused[0].F)):
+        torch.testing.assert_close(a, b, rtol=rtol, atol=atol)
+    torch.testing.assert_close(fused[1], unfused[1], rtol=rtol, atol=0)
+    for name in fused[2]:
+        g, h = fused[2][name], unfused[2][name]
+        assert float((g - h).norm() / h.norm()) <= (1e-4 if dtype == torch.float32 else 1e-11), name
+
+
+def test_fused_rollout_is_the_reference_rollout():
+    """The compiled fused step against the reference backend's stress and substep (autograd), float64, 3D."""
+    grid, p = body(3, F64, n=90, seed=4)
+    results = []
+    for backend in ("compiled", "reference"):
+        sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0, -9.8, 0.0),
+                        backend=backend, dt_policy="ignore")
+        results.append(loss_and_grads(sim, p, 6))
+    (fc, lc, gc), (fr, lr, gr) = results
+    torch.testing.assert_close(fc.x, fr.x, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(lc, lr, rtol=1e-12, atol=0)
+    for name in gc:
+        assert float((gc[name] - gr[name]).norm() / gr[name].norm()) <= 1e-10, name
+
+
+def _op_args(dim: int, n: int = 40, seed: int = 2):
+    grid, p = body(dim, F64, n=n, seed=seed)
+    mu, lam = mpmtorch.lame_parameters(p.E, p.nu)
+    params = SubstepParams.build(grid.origin, grid.dx, grid.res, 2, 1e-3, (0.0, -9.8, 0.0)[:dim], 0.0, 1e-12,
+                                 [1] * (2 * dim), [2] * (2 * dim), True)
+    tensors = dict(x=p.x, v=p.v, C=p.C, F=p.F.contiguous(), mu=mu.contiguous(), lam=lam.contiguous(),
+                   material=p.material.to(torch.int32).contiguous(), mass=p.mass, vol=p.vol)
+    return tensors, params.args()
+
+
+def test_gradcheck_substep_elastic_3d():
+    tensors, tail = _op_args(3, n=24)
+    names = ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
+    leaves = [tensors[k].detach().clone().requires_grad_(True) for k in names]
+
+    def f(*ts):
+        kw = dict(zip(names, ts))
+        return torch.ops.mpmtorch.substep_elastic(*(kw.get(k, tensors[k]) for k in tensors), *tail)
+
+    # mass and vol (~1e-4) enter through factors near 1, so the finite-difference step is relative to their size.
+    def scaled(*ts):
+        return f(*ts[:6], tensors["mass"] * ts[6], tensors["vol"] * ts[7])
+
+    ones = [torch.ones_like(tensors[k]).requires_grad_(True) for k in ("mass", "vol")]
+    assert torch.autograd.gradcheck(scaled, (*leaves[:6], *ones), eps=1e-6, atol=1e-6, rtol=1e-5)
+    # ... and against the reference composition of the stress and the substep.
+    out_c = f(*leaves)
+    out_r = reference.substep_elastic(*(dict(zip(names, leaves)).get(k, tensors[k]) for k in tensors), *tail)
+    for a, b in zip(out_c, out_r):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+    cot = [torch.randn_like(o) for o in out_c]
+    g_c = torch.autograd.grad(out_c, leaves, cot)
+    g_r = torch.autograd.grad(out_r, leaves, cot)
+    for name, a, b in zip(names, g_c, g_r):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_undefined_stress_is_named_like_the_stress_op(dim):
+    tensors, tail = _op_args(dim)
+    F = tensors["F"].clone()
+    F[7] = -F[7]  # J <= 0 (odd dimension: det flips; even: flip one row)
+    if dim == 2:
+        F[7, 0] = -F[7, 0]
+    material = tensors["material"].clone()
+    material[7] = 1  # neo-Hookean: undefined at J <= 0
+    with pytest.raises(UndefinedStressError) as info:
+        mpmtorch.substep_elastic(*{**tensors, "F": F.contiguous(), "material": material}.values(), *tail)
+    assert (info.value.op, info.value.argument, info.value.index) == ("mpmtorch.substep_elastic", "F", 7)
+    material = tensors["material"].clone()
+    material[11] = 9
+    with pytest.raises(InvalidMaterialError) as info:
+        mpmtorch.substep_elastic(*{**tensors, "material": material}.values(), *tail)
+    assert (info.value.argument, info.value.index) == ("material", 11)
+
+
+def test_simulator_names_the_step_of_an_undefined_fused_stress():
+    grid, p = body(2, F64)
+    p.material = torch.ones(p.n, dtype=torch.int64)  # all neo-Hookean
+    F = p.F.clone()
+    F[5, 0] = -F[5, 0]
+    p.F = F
+    sim = Simulator(grid, [FixedCorotated(), NeoHookean()], dt=2e-4, dt_policy="ignore")
+    with pytest.raises(SimulationError, match=r"step 0: .*particle 5"):
+        sim.rollout(p, 3)
