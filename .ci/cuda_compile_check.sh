@@ -119,7 +119,7 @@ import torch
 import mpmtorch._C  # noqa: F401  (the CUDA build in the build folder, not the checkout's)
 
 ops = ["p2g", "p2g_backward", "g2p", "g2p_backward", "p2g_mass", "p2g_mass_backward", "kirchhoff_stress",
-       "kirchhoff_stress_backward", "substep", "substep_backward"]
+       "kirchhoff_stress_backward", "substep", "substep_backward", "substep_elastic", "substep_elastic_backward"]
 missing = [op for op in ops if not torch._C._dispatch_has_kernel_for_dispatch_key(f"mpmtorch::{op}", "CUDA")]
 if missing:
     raise SystemExit(f"cuda_compile_check: no CUDA kernel registered for {missing}")
