@@ -4,13 +4,15 @@ the adjoint kernels in reverse and needs every value it read), ``wp.Tape`` aroun
 ``tape.backward(loss)``. Warp's CPU device runs each launch on one thread, whatever ``threads`` says.
 
 Kernels are built per scalar type (float32 or float64) by :func:`_kernels`; building and the first launch compile
-them (LLVM), which the driver's warm-up call leaves out of the timings. Nothing runs at import: ``import warp``
-happens in :class:`WarpRunner`.
+them (LLVM), which the driver's warm-up call leaves out of the timings. :class:`WarpRunner` takes its array shapes
+from the scene, so the 3D scene's runner (warp_peer3d.py) is this one with the 3D kernels. Nothing runs at import:
+``import warp`` happens in :class:`WarpRunner`.
 """
 
 # No "from __future__ import annotations": Warp reads the kernels' annotations as types, and closure types
 # (vec2, mat22 of the chosen scalar) as strings would not resolve.
 import functools
+from typing import Any
 
 import numpy as np
 
@@ -28,13 +30,12 @@ def _import_warp():
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(scalar_name: str):
-    """The kernels of one scalar type ('float32' | 'float64'), built once per process."""
+def _spline_weights(scalar_name: str):
+    """weights(f) -> the quadratic B-spline weights of the three nodes on one axis, f = x / dx - base (a Warp
+    function of one scalar type)."""
     wp = _import_warp()
     scalar = getattr(wp, scalar_name)
-    vec2 = wp.types.vector(2, dtype=scalar)
     vec3 = wp.types.vector(3, dtype=scalar)
-    mat22 = wp.types.matrix((2, 2), dtype=scalar)
 
     @wp.func
     def weights(f: scalar):
@@ -42,6 +43,36 @@ def _kernels(scalar_name: str):
         b = f - scalar(1.0)
         c = f - scalar(0.5)
         return vec3(scalar(0.5) * a * a, scalar(0.75) - b * b, scalar(0.5) * c * c)
+
+    return weights
+
+
+@functools.lru_cache(maxsize=None)
+def _add_control():
+    """F0 = F_rest + U per particle: a kernel generic in the matrix type (Warp builds one per type at launch)."""
+    wp = _import_warp()
+
+    @wp.kernel(module="unique")
+    def add_control(F_rest: wp.array(dtype=Any), U: wp.array(dtype=Any), F0: wp.array(dtype=Any)):
+        p = wp.tid()
+        F0[p] = F_rest[p] + U[p]
+
+    return add_control
+
+
+def _shared(scalar_name: str, dim: int):
+    """What the 2D and 3D kernels share, for one scalar type and dimension: (wp, scalar, vec, mat, weights,
+    add_control), vec and mat the dim-vector and dim x dim matrix types."""
+    wp = _import_warp()
+    scalar = getattr(wp, scalar_name)
+    return (wp, scalar, wp.types.vector(dim, dtype=scalar), wp.types.matrix((dim, dim), dtype=scalar),
+            _spline_weights(scalar_name), _add_control())
+
+
+@functools.lru_cache(maxsize=None)
+def _kernels(scalar_name: str):
+    """The kernels of one scalar type ('float32' | 'float64'), built once per process."""
+    wp, scalar, vec2, mat22, weights, add_control = _shared(scalar_name, 2)
 
     @wp.func
     def node_offset(i: int, j: int, fx: vec2, inv_dx: scalar):
@@ -60,11 +91,6 @@ def _kernels(scalar_name: str):
         R = mat22(c, -s, s, c)
         J = wp.determinant(F)
         return scalar(2.0) * mu * (F - R) * wp.transpose(F) + lam * (J - scalar(1.0)) * J * wp.identity(n=2, dtype=scalar)
-
-    @wp.kernel(module="unique")
-    def add_control(F_rest: wp.array(dtype=mat22), U: wp.array(dtype=mat22), F0: wp.array(dtype=mat22)):
-        p = wp.tid()
-        F0[p] = F_rest[p] + U[p]
 
     @wp.kernel(module="unique")
     def p2g(x: wp.array(dtype=vec2), v: wp.array(dtype=vec2), C: wp.array(dtype=mat22), F: wp.array(dtype=mat22),
@@ -153,47 +179,52 @@ def _kernels(scalar_name: str):
         d = grid_m[i, j] - target[i, j]
         wp.atomic_add(loss, 0, scalar(0.5) * d * d)
 
-    return dict(wp=wp, scalar=scalar, vec2=vec2, mat22=mat22, add_control=add_control, p2g=p2g,
+    return dict(wp=wp, scalar=scalar, vec=vec2, mat=mat22, add_control=add_control, p2g=p2g,
                 grid_update=grid_update, g2p=g2p, p2g_mass=p2g_mass, grid_mass_loss=grid_mass_loss)
 
 
 class WarpRunner:
-    """The peer scene in Warp on the CPU device; ``forward()`` -> loss, ``forward_backward()`` -> (loss, dL/dU)."""
+    """The peer scene in Warp on the CPU device; ``forward()`` -> loss, ``forward_backward()`` -> (loss, dL/dU).
+
+    The runner is written once for D = 2 and 3: the arrays take their shapes from the scene and their vector and
+    matrix types from ``kernel_set`` (the 2D kernels here, the 3D ones in warp_peer3d.py)."""
 
     name = "warp"
+    kernel_set = staticmethod(_kernels)
 
     def __init__(self, scene: PeerScene, dtype: str = "float32", threads: int = 1):
-        k = _kernels(dtype)
+        k = self.kernel_set(dtype)
         wp = self.wp = k["wp"]
         wp.init()
         self.k, self.scene = k, scene
         self.threads = 1  # Warp's CPU launches are serial
         np_t = np.float64 if dtype == "float64" else np.float32
         self.np_t = np_t
-        s, n, T, res = scene, scene.n, scene.steps, scene.res
+        s, n, T, D = scene, scene.n, scene.steps, scene.dim
+        nodes = (scene.res,) * D
         dev = self.device = "cpu"
-        vec2, mat22, scalar = k["vec2"], k["mat22"], k["scalar"]
+        vec, mat, scalar = k["vec"], k["mat"], k["scalar"]
 
         def particles(dt_):
             return [wp.zeros(n, dtype=dt_, device=dev, requires_grad=True) for _ in range(T + 1)]
 
-        self.x, self.v, self.C, self.F = particles(vec2), particles(vec2), particles(mat22), particles(mat22)
-        self.x[0] = wp.array(s.x.astype(np_t), dtype=vec2, device=dev, requires_grad=True)
-        self.F_rest = wp.array(np.tile(np.eye(2, dtype=np_t), (n, 1, 1)), dtype=mat22, device=dev)
-        self.U = wp.array(s.U.astype(np_t), dtype=mat22, device=dev, requires_grad=True)
-        self.grid_m = [wp.zeros((res, res), dtype=scalar, device=dev, requires_grad=True) for _ in range(T)]
-        self.grid_mv = [wp.zeros((res, res), dtype=vec2, device=dev, requires_grad=True) for _ in range(T)]
-        self.grid_v = [wp.zeros((res, res), dtype=vec2, device=dev, requires_grad=True) for _ in range(T)]
-        self.loss_grid = wp.zeros((res, res), dtype=scalar, device=dev, requires_grad=True)
+        self.x, self.v, self.C, self.F = particles(vec), particles(vec), particles(mat), particles(mat)
+        self.x[0] = wp.array(s.x.astype(np_t), dtype=vec, device=dev, requires_grad=True)
+        self.F_rest = wp.array(np.tile(np.eye(D, dtype=np_t), (n, 1, 1)), dtype=mat, device=dev)
+        self.U = wp.array(s.U.astype(np_t), dtype=mat, device=dev, requires_grad=True)
+        self.grid_m = [wp.zeros(nodes, dtype=scalar, device=dev, requires_grad=True) for _ in range(T)]
+        self.grid_mv = [wp.zeros(nodes, dtype=vec, device=dev, requires_grad=True) for _ in range(T)]
+        self.grid_v = [wp.zeros(nodes, dtype=vec, device=dev, requires_grad=True) for _ in range(T)]
+        self.loss_grid = wp.zeros(nodes, dtype=scalar, device=dev, requires_grad=True)
         self.target = wp.array(s.target.astype(np_t), dtype=scalar, device=dev)
         self.loss = wp.zeros(1, dtype=scalar, device=dev, requires_grad=True)
         self.c = dict(p_mass=scalar(s.p_mass), p_vol=scalar(s.p_vol), mu=scalar(s.mu), lam=scalar(s.lam),
-                      inv_dx=scalar(1.0 / s.dx), dt=scalar(s.dt), gravity=vec2(*s.gravity),
+                      inv_dx=scalar(1.0 / s.dx), dt=scalar(s.dt), gravity=vec(*s.gravity),
                       threshold=scalar(s.mass_threshold))
 
     def _run(self) -> None:
         wp, k, c, s, dev = self.wp, self.k, self.c, self.scene, self.device
-        n, res = s.n, s.res
+        n, res, nodes = s.n, s.res, (s.res,) * s.dim
         wp.launch(k["add_control"], dim=n, inputs=[self.F_rest, self.U, self.F[0]], device=dev)
         for t in range(s.steps):
             self.grid_m[t].zero_()
@@ -201,7 +232,7 @@ class WarpRunner:
             wp.launch(k["p2g"], dim=n, device=dev,
                       inputs=[self.x[t], self.v[t], self.C[t], self.F[t], c["p_mass"], c["p_vol"], c["mu"],
                               c["lam"], c["inv_dx"], c["dt"], self.grid_m[t], self.grid_mv[t]])
-            wp.launch(k["grid_update"], dim=(res, res), device=dev,
+            wp.launch(k["grid_update"], dim=nodes, device=dev,
                       inputs=[self.grid_m[t], self.grid_mv[t], c["dt"], c["gravity"], c["threshold"], s.wall_band,
                               res, self.grid_v[t]])
             wp.launch(k["g2p"], dim=n, device=dev,
@@ -211,7 +242,7 @@ class WarpRunner:
         self.loss.zero_()
         wp.launch(k["p2g_mass"], dim=n, inputs=[self.x[s.steps], c["p_mass"], c["inv_dx"], self.loss_grid],
                   device=dev)
-        wp.launch(k["grid_mass_loss"], dim=(res, res), inputs=[self.loss_grid, self.target, self.loss], device=dev)
+        wp.launch(k["grid_mass_loss"], dim=nodes, inputs=[self.loss_grid, self.target, self.loss], device=dev)
 
     def forward(self) -> float:
         self._run()
