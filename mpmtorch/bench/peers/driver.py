@@ -1,11 +1,17 @@
 """Peer benchmark: the same differentiable MLS-MPM problem in mpmtorch, NVIDIA Warp and Taichi, in one run.
 
-    mpmtorch-bench-peers [--grids 64 128] [--steps 200] [--threads 1|2] [--repeats 5] [--peers warp taichi] [--json]
+    mpmtorch-bench-peers [--dim 2|3] [--grids 64 128] [--steps 200] [--threads 1|2] [--repeats 5]
+                         [--peers warp taichi] [--json]
     python3 -m mpmtorch.bench.peers ...
 
-The problem (mpmtorch.bench.peers.problem): a 2D elastic disk, 4 particles per cell, fixed-corotated E = 1e3,
-nu = 0.2, quadratic MLS-MPM, gravity, slip walls 3 nodes thick, dt = 1e-4, T steps, a grid-mass loss of the final
-state and its gradient w.r.t. an add-mode F control at step 0.
+The problem (mpmtorch.bench.peers.problem): a 2D elastic disk, 4 particles per cell (--dim 2, the default; grids 64
+and 128), or a 3D elastic ball, 8 particles per cell (--dim 3; grids 32 and 48, 3,648 and 12,568 particles; 64 has
+29,464), fixed-corotated E = 1e3, nu = 0.2, quadratic MLS-MPM, gravity, slip walls 3 nodes thick, dt = 1e-4,
+T steps, a grid-mass loss of the final state and its gradient w.r.t. an add-mode F control at step 0. In 3D, Warp
+runs warp_peer3d.py's kernels and Taichi the same D-generic kernels as in 2D, with a Newton polar decomposition for
+the closest rotation (Taichi 1.7.4 cannot differentiate its 3D SVD). The 3D warm-up is long: Taichi compiles its 3D
+gradient kernels for about 3 minutes per grid and scalar type on a cold offline cache, and Warp's per-step grids
+take (n_cells + 1)^3 x 7 scalars x T, twice with gradients (0.66 GB in float32 at 48 cells and 100 steps).
 
 1. Agreement, float64: on every grid, each peer's loss and dL/dU are compared with mpmtorch's (compiled backend):
    loss relative difference |L - L_mpmtorch| / |L_mpmtorch| <= LOSS_RTOL and gradient relative L2
@@ -40,35 +46,41 @@ import torch
 
 from ..machine import cpu_model
 from ..meters import time_ms
-from .problem import MpmtorchRunner, PeerScene, build_scene
+from .problem import MpmtorchRunner, PeerScene, build_peer_scene
 
 LOSS_RTOL = 1e-10
 GRAD_RTOL = 1e-8
 PEERS = ("warp", "taichi")
+DIMS = (2, 3)
+DEFAULT_GRIDS = {2: (64, 128), 3: (32, 48)}
 BACKEND_LABEL = {"mpmtorch": "mpmtorch (compiled)", "warp": "warp (cpu)", "taichi": "taichi (cpu)"}
 
 
-def peer_runner(name: str):
-    """The runner class of a peer; ImportError with the install command when the peer is not installed."""
+def peer_runner(name: str, dim: int = 2):
+    """The runner class of a peer for the ``dim``-D scene; ImportError with the install command when the peer is not
+    installed."""
+    if dim not in DIMS:
+        raise ValueError(f"mpmtorch-bench-peers: dim must be one of {DIMS}, got {dim!r}")
     if name == "warp":
         from .warp_peer import WarpRunner, _import_warp
+        from .warp_peer3d import WarpRunner3D
 
         _import_warp()
-        return WarpRunner
+        return WarpRunner if dim == 2 else WarpRunner3D
     if name == "taichi":
         from .taichi_peer import TaichiRunner, _import_taichi
 
         _import_taichi()
-        return TaichiRunner
+        return TaichiRunner  # its kernels are written for both dimensions
     raise ValueError(f"mpmtorch-bench-peers: unknown peer {name!r}; choose from {PEERS}")
 
 
-def available_peers(names: Sequence[str]) -> tuple[dict, dict]:
-    """({name: runner class} of the installed peers, {name: why not} of the others)."""
+def available_peers(names: Sequence[str], dim: int = 2) -> tuple[dict, dict]:
+    """({name: runner class} of the installed peers for the ``dim``-D scene, {name: why not} of the others)."""
     found, missing = {}, {}
     for name in names:
         try:
-            found[name] = peer_runner(name)
+            found[name] = peer_runner(name, dim)
         except ImportError as exc:
             missing[name] = str(exc)
     return found, missing
@@ -95,8 +107,9 @@ def agreement(scene: PeerScene, peers: dict, threads: int) -> list[dict]:
             loss, grad = runner.forward_backward()
         finally:
             runner.close()
-        rows.append({"name": "peers_check", "backend": name, "grid": scene.n_cells, "n_particles": scene.n,
-                     "steps": scene.steps, "dtype": "float64", "loss_rtol": LOSS_RTOL, "grad_rtol": GRAD_RTOL,
+        rows.append({"name": "peers_check", "backend": name, "dim": scene.dim, "grid": scene.n_cells,
+                     "n_particles": scene.n, "steps": scene.steps, "dtype": "float64", "loss_rtol": LOSS_RTOL,
+                     "grad_rtol": GRAD_RTOL,
                      **compare(loss, grad, ref_loss, ref_grad)})
     return rows
 
@@ -122,8 +135,9 @@ def timing(scene: PeerScene, runners: dict, threads: int, repeats: int, dtype: s
     for name, t in times.items():
         fwd = statistics.median(w for w, _ in t["fwd"])
         fb = statistics.median(w for w, _ in t["fb"])
-        rows.append({"name": "peers", "backend": name, "n_particles": scene.n, "grid": scene.n_cells, "dtype": dtype,
-                     "threads": built[name].threads, "steps": T, "repeats": repeats,
+        rows.append({"name": "peers", "backend": name, "dim": scene.dim, "n_particles": scene.n,
+                     "grid": scene.n_cells, "dtype": dtype, "threads": built[name].threads, "steps": T,
+                     "repeats": repeats,
                      "forward_ms": fwd / T, "forward_backward_ms": fb / T,
                      "forward_total_ms": fwd, "forward_backward_total_ms": fb,
                      "forward_cpu_ms": statistics.median(c for _, c in t["fwd"]) / T,
@@ -165,14 +179,16 @@ def format_timing(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run(grids: Sequence[int] = (64, 128), steps: int = 200, threads: int = 1, repeats: int = 5,
+def run(grids: Optional[Sequence[int]] = None, steps: int = 200, threads: int = 1, repeats: int = 5,
         peers: Sequence[str] = PEERS, check_steps: Optional[int] = None, check: bool = True,
-        log=print) -> tuple[list[dict], list[dict], dict]:
-    """(agreement rows, timing rows, missing peers {name: why}) of the whole benchmark."""
+        log=print, dim: int = 2) -> tuple[list[dict], list[dict], dict]:
+    """(agreement rows, timing rows, missing peers {name: why}) of the whole benchmark on the ``dim``-D scene;
+    ``grids`` None: DEFAULT_GRIDS[dim]."""
     if steps < 1 or repeats < 1 or threads < 1:
         raise ValueError(f"mpmtorch-bench-peers: steps, repeats and threads must be >= 1, got {steps}, {repeats}, "
                          f"{threads}")
-    found, missing = available_peers(peers)
+    found, missing = available_peers(peers, dim)
+    grids = DEFAULT_GRIDS[dim] if grids is None else grids
     for name, why in missing.items():
         log(f"{name}: not installed, left out ({why})")
     old_threads = torch.get_num_threads()
@@ -182,7 +198,7 @@ def run(grids: Sequence[int] = (64, 128), steps: int = 200, threads: int = 1, re
         for n_cells in grids:
             agreeing = dict(found)
             if check and found:
-                c = agreement(build_scene(int(n_cells), check_steps or steps), found, threads)
+                c = agreement(build_peer_scene(dim, int(n_cells), check_steps or steps), found, threads)
                 checks += c
                 for r in c:
                     if not r["agrees"]:
@@ -190,8 +206,8 @@ def run(grids: Sequence[int] = (64, 128), steps: int = 200, threads: int = 1, re
                             f"(loss rel. diff {r['loss_rel_diff']:.2e}, gradient rel. L2 {r['grad_rel_l2']:.2e}): "
                             f"not timed")
                         agreeing.pop(r["backend"])
-            rows += timing(build_scene(int(n_cells), steps), {"mpmtorch": MpmtorchRunner, **agreeing}, threads,
-                           repeats)
+            rows += timing(build_peer_scene(dim, int(n_cells), steps), {"mpmtorch": MpmtorchRunner, **agreeing},
+                           threads, repeats)
     finally:
         torch.set_num_threads(old_threads)
     return checks, rows, missing
@@ -201,7 +217,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="mpmtorch-bench-peers",
                                  description="mpmtorch against NVIDIA Warp and Taichi on one differentiable MLS-MPM "
                                              "problem: float64 agreement first, then float32 timings side by side.")
-    ap.add_argument("--grids", type=int, nargs="+", default=[64, 128], help="cells per axis")
+    ap.add_argument("--dim", type=int, choices=list(DIMS), default=2,
+                    help="2: the disk (default), 3: the ball (mpmtorch.bench.peers.problem)")
+    ap.add_argument("--grids", type=int, nargs="+", default=None,
+                    help="cells per axis (default: 64 128 in 2D, 32 48 in 3D)")
     ap.add_argument("--steps", type=int, default=200, help="T, steps of the timed rollout")
     ap.add_argument("--threads", type=int, choices=[1, 2], default=1,
                     help="torch.set_num_threads and Taichi's cpu_max_num_threads (Warp's CPU device: always 1)")
@@ -217,10 +236,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"machine: {info['cpu']}, {info['cores']} cores, load average {', '.join(f'{x:.1f}' for x in info['load_avg'])}; "
               f"torch {info['torch']}, threads {args.threads} (Warp CPU: 1); float32 timings exclude JIT compilation "
               f"(one warm-up forward and forward+backward each)", flush=True)
+        if args.dim == 3:
+            print("scene: the 3D ball, 8 particles per cell (grid = cells per axis); Taichi's closest rotation is a "
+                  "Newton polar decomposition (Taichi 1.7.4 has no reverse mode for its 3D SVD)", flush=True)
     # With --json, stdout holds only the rows: the peers' own start-up lines (Taichi's banner) go to stderr.
     with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
         checks, rows, missing = run(args.grids, args.steps, args.threads, args.repeats, args.peers,
-                                    args.check_steps, not args.no_check, log)
+                                    args.check_steps, not args.no_check, log, args.dim)
     if args.json:
         for r in checks + rows:
             print(json.dumps({**r, "cpu": info["cpu"], "cores": info["cores"], "load_avg": info["load_avg"]}))
