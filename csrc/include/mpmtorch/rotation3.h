@@ -121,15 +121,27 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
       if (at <= T(1) / eps && theta < T(0)) t = -t;
       const T c = T(1) / mpm_sqrt(t * t + T(1));
       const T s = t * c;
-      Mat<T, 3> J = Mat<T, 3>::identity();
-      J.m[p][p] = c;
-      J.m[q][q] = c;
-      J.m[p][q] = s;
-      J.m[q][p] = -s;
-      A = matmul_tn(J, matmul(A, J));
+      // A <- J^T A J and V <- V J for the plane rotation J (identity but J_pp = J_qq = c, J_pq = s, J_qp = -s),
+      // written out: only rows and columns p and q change. Each entry is the sum the full 3x3 products formed, in
+      // the same order (p < q), without their terms times 0 and 1, which added nothing: the same values for a
+      // fraction of the work (the full products were most of a 3D step's stress).
+      for (int i = 0; i < 3; ++i) {  // columns p, q of A J
+        const T aip = A.m[i][p], aiq = A.m[i][q];
+        A.m[i][p] = aip * c + aiq * (-s);
+        A.m[i][q] = aip * s + aiq * c;
+      }
+      for (int j = 0; j < 3; ++j) {  // rows p, q of J^T (A J)
+        const T apj = A.m[p][j], aqj = A.m[q][j];
+        A.m[p][j] = c * apj + (-s) * aqj;
+        A.m[q][j] = s * apj + c * aqj;
+      }
       A.m[p][q] = T(0);
       A.m[q][p] = T(0);
-      V = matmul(V, J);
+      for (int i = 0; i < 3; ++i) {  // columns p, q of V J
+        const T vip = V.m[i][p], viq = V.m[i][q];
+        V.m[i][p] = vip * c + viq * (-s);
+        V.m[i][q] = vip * s + viq * c;
+      }
     }
   }
   for (int i = 0; i < 3; ++i) lambda[i] = A.m[i][i];
