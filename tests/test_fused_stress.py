@@ -1,8 +1,9 @@
 """The stress fused into the substep (the substep_elastic op, issue #12): a rollout with the built-in materials runs
 one op per step whose kernel evaluates the stress of F inside P2G and pulls dL/dtau back through it inside the P2G
-VJP. It must give what the stress op followed by the substep op gives (Simulator.fuse_stress = False), in 2D and 3D,
-forward and gradients, report an undefined stress as the stress op does, and gradcheck in float64 in 3D (the 2D
-op is in the generic op tests of test_ops.py).
+VJP. It must give what the stress op followed by the substep op gives (Simulator.fuse_stress = False), forward and
+gradients (the simulator fuses in 2D, and in 3D without gradients: Simulator.fuses_stress), report an undefined
+stress as the stress op does, and gradcheck in float64 in 3D (the 2D op is in the generic op tests of
+test_ops.py).
 """
 
 from __future__ import annotations
@@ -67,6 +68,30 @@ def test_fused_rollout_matches_stress_then_substep(dim, dtype):
     for name in fused[2]:
         g, h = fused[2][name], unfused[2][name]
         assert float((g - h).norm() / h.norm()) <= (1e-4 if dtype == torch.float32 else 1e-11), name
+
+
+def test_where_the_step_fuses_the_stress():
+    """2D: always (built-in, non-hardening materials); 3D: without gradients only (with them the two ops' saved
+    stress spares the backward a second 3D rotation). A 3D rollout without gradients matches the two ops."""
+    for dim in (2, 3):
+        grid, p = body(dim, F64)
+        sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0,) * dim,
+                        dt_policy="ignore")
+        b = sim.prepare(p)
+        with torch.no_grad():
+            assert sim.fuses_stress(b)
+        assert sim.fuses_stress(b) == (dim == 2)
+        sim.fuse_stress = False
+        assert not sim.fuses_stress(b)
+    grid, p = body(3, F64)
+    sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0, -9.8, 0.0),
+                    dt_policy="ignore")
+    with torch.no_grad():
+        fused = sim.rollout(p, 12).final
+        sim.fuse_stress = False
+        unfused = sim.rollout(p, 12).final
+    torch.testing.assert_close(fused.x, unfused.x, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(fused.F, unfused.F, rtol=1e-12, atol=1e-15)
 
 
 def test_fused_rollout_is_the_reference_rollout():

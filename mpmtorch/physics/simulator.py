@@ -224,8 +224,8 @@ class Simulator(nn.Module):
     ``state_dict()`` holds them and the scene constants (extra state), and ``load_state_dict`` restores both.
     """
 
-    # Whether the compiled stress runs inside the substep op where the scene allows it (see :meth:`step`). A switch
-    # for comparisons (tests, benchmarks): both settings give the same bits.
+    # Whether the compiled stress runs inside the substep op where the scene allows it (see :meth:`fuses_stress`). A
+    # switch for comparisons (tests, benchmarks): both settings give the same bits at the baseline kernel level.
     fuse_stress: bool = True
 
     def __init__(self, grid: Grid, materials: Sequence[Material] = (), dt: float = 1e-4,
@@ -472,17 +472,15 @@ class Simulator(nn.Module):
 
     def step(self, state: State, body: Body) -> State:
         """Advance one step: stress, fused substep, then the materials' projection and F reset hooks. Controls act
-        on the state before it (see :meth:`rollout`). Where every particle's stress is a compiled material's and
-        none hardens (the stress is a function of F, mu, lam alone), the stress runs inside the substep op
-        (``substep_elastic``: one op and autograd node per step, no stress saved for the backward; the same bits as
-        the stress op followed by the substep op, which :attr:`fuse_stress` = False restores)."""
+        on the state before it (see :meth:`rollout`). Where the stress runs inside the substep op, see
+        :meth:`fuses_stress`."""
         F = state.F
         params = body.substep_params
         if params is None:
             params = body.substep_params = SubstepParams.build(
                 self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
                 body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self._tiles)
-        if self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups):
+        if self.fuses_stress(body):
             x, v, C, F_new = substep_elastic_with(state.x, state.v, state.C, F, body.mu, body.lam,
                                                   body.kernel_material, body.mass, body.vol, params)
         else:
@@ -500,6 +498,19 @@ class Simulator(nn.Module):
         for m, idx in body.reset_groups:
             F_new = F_new.index_copy(0, idx, m.reset(F_new[idx]))
         return State(x, v, C, F_new, plastic=plastic)
+
+    def fuses_stress(self, body: Body) -> bool:
+        """Whether a step runs the stress inside the substep op (``substep_elastic``: one op and one autograd node
+        per step, the stress recomputed in the backward instead of saved) rather than the stress op and then the
+        substep op. It does where every particle's stress is a compiled material's and none hardens (the stress is
+        a function of F, mu and lam alone), in 2D, and in 3D without gradients. In 3D with gradients the two ops run:
+        the fused backward would recompute the 3D closest rotation (a Jacobi SVD, ~0.5 us a particle, more than a
+        particle's P2G and G2P together) where the two ops' backward reads the saved stress (36 more bytes per
+        particle-step); measured on a 3,648-particle ball, forward+backward 12.0-12.9 ms a step fused against
+        9.2-10.1 ms. Both give the same bits at the baseline kernel level; :attr:`fuse_stress` = False turns the
+        fused op off everywhere."""
+        return (self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups)
+                and (self.grid.dim == 2 or not torch.is_grad_enabled()))
 
     # ------------------------------------------------------------------------------------------------ rollouts
 
