@@ -50,12 +50,16 @@ def loss_and_grads(sim: Simulator, p: Particles, steps: int):
     return final, loss.detach(), dict(zip([*leaves, "U"], grads))
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+# 2D only: in 3D with gradients the simulator runs the two ops either way (Simulator.fuses_stress), so the
+# comparison could not fail there; the 3D fused op's gradients are checked by the gradcheck and the reference
+# comparison below, and its forward in a rollout by test_where_the_step_fuses_the_stress.
+@pytest.mark.parametrize("dim", [2])
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
 def test_fused_rollout_matches_stress_then_substep(dim, dtype):
     grid, p = body(dim, dtype)
     sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0, -9.8, 0.0)[:dim],
                     dt_policy="ignore")
+    assert sim.fuses_stress(sim.prepare(p))
     fused = loss_and_grads(sim, p, 12)
     sim.fuse_stress = False
     unfused = loss_and_grads(sim, p, 12)
