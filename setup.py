@@ -151,7 +151,7 @@ def _cpu_kernel_extension(level: str, include_dirs: list):
 
 def _extensions(with_cuda: bool, levels: list) -> list:
     _compiler_or_exit()
-    core_sources = [os.path.join("csrc", "ops.cpp"), os.path.join("csrc", "autograd.cpp")]
+    core_sources = [os.path.join("csrc", name) for name in ("ops.cpp", "autograd.cpp", "rollout.cpp")]
     include_dirs = [os.path.join(HERE, "csrc", "include")]
     opt = _opt_flags()
     cxx_flags = opt + ["-fvisibility=hidden"]

@@ -14,22 +14,14 @@
 #include <tuple>
 #include <vector>
 
+#include "substep_scalars.h"
+
 namespace mpmtorch {
 namespace {
 
 using at::Tensor;
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
-using Floats = c10::ArrayRef<double>;
-using Ints = c10::ArrayRef<int64_t>;
-
-// The dispatcher handle of op `name` with C++ signature Sig, looked up once per call site (the lambda gives each
-// site its own static; handles stay valid for the life of the library).
-#define MPMTORCH_OP(Sig, name)                                                                      \
-  ([]() -> const c10::TypedOperatorHandle<Sig>& {                                                   \
-    static const auto handle = c10::Dispatcher::singleton().findSchemaOrThrow(name, "").typed<Sig>(); \
-    return handle;                                                                                  \
-  }())
 
 // The cotangent of an output autograd did not reach (undefined), as the zeros the backward ops expect.
 Tensor cotangent(const Tensor& g, const Tensor& like) { return g.defined() ? g.contiguous() : at::zeros_like(like); }
@@ -183,6 +175,13 @@ Tensor kirchhoff_stress_autograd(const Tensor& F, const Tensor& mu, const Tensor
 
 // ------------------------------------------------------------------------------------------------ substep
 
+// The four cotangents of (x', v', C', F'), zeros where autograd reached none.
+std::tuple<Tensor, Tensor, Tensor, Tensor> substep_cotangents(const variable_list& grads,
+                                                                const variable_list& saved) {
+  return {cotangent(grads[0], saved[0]), cotangent(grads[1], saved[1]), cotangent(grads[2], saved[2]),
+          cotangent(grads[3], saved[3])};
+}
+
 using SubstepSig = std::tuple<Tensor, Tensor, Tensor, Tensor>(const Tensor&, const Tensor&, const Tensor&,
                                                               const Tensor&, const Tensor&, const Tensor&,
                                                               const Tensor&, Floats, double, Ints, int64_t, double,
@@ -195,45 +194,23 @@ using SubstepBackwardSig = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Te
 struct Substep : torch::autograd::Function<Substep> {
   static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& v, const Tensor& C,
                                const Tensor& F, const Tensor& stress, const Tensor& mass, const Tensor& vol,
-                               std::vector<double> origin, double dx, std::vector<int64_t> res, int64_t order,
-                               double dt, std::vector<double> gravity, double drag, double mass_threshold,
-                               std::vector<int64_t> wall_kind, std::vector<int64_t> wall_band, bool clamp,
-                               int64_t tiles) {
+                               const SubstepScalars& a) {
     at::AutoDispatchBelowADInplaceOrView below;
-    auto out = MPMTORCH_OP(SubstepSig, "mpmtorch::substep")
-                   .call(x, v, C, F, stress, mass, vol, origin, dx, res, order, dt, gravity, drag, mass_threshold,
-                         wall_kind, wall_band, clamp, tiles);
+    auto out = call_substep_op(MPMTORCH_OP(SubstepSig, "mpmtorch::substep"), a, x, v, C, F, stress, mass, vol);
     // v_new and C_new are the next step's inputs in a rollout, so saving them costs no memory.
     ctx->save_for_backward({x, v, C, F, stress, mass, vol, std::get<1>(out), std::get<2>(out)});
-    auto& d = ctx->saved_data;
-    d["origin"] = origin;
-    d["dx"] = dx;
-    d["res"] = res;
-    d["order"] = order;
-    d["dt"] = dt;
-    d["gravity"] = gravity;
-    d["drag"] = drag;
-    d["mass_threshold"] = mass_threshold;
-    d["wall_kind"] = wall_kind;
-    d["wall_band"] = wall_band;
-    d["clamp"] = clamp;
-    d["tiles"] = tiles;
+    a.save(ctx);
     return {std::get<0>(out), std::get<1>(out), std::get<2>(out), std::get<3>(out)};
   }
 
   static variable_list backward(AutogradContext* ctx, variable_list grads) {
     const auto s = ctx->get_saved_variables();  // x, v, C, F, stress, mass, vol, v_new, C_new
-    auto& d = ctx->saved_data;
-    auto g = MPMTORCH_OP(SubstepBackwardSig, "mpmtorch::substep_backward")
-                 .call(cotangent(grads[0], s[0]), cotangent(grads[1], s[1]), cotangent(grads[2], s[2]),
-                       cotangent(grads[3], s[3]), s[7], s[8], s[0], s[1], s[2], s[3], s[4], s[5], s[6],
-                       d["origin"].toDoubleVector(), d["dx"].toDouble(), d["res"].toIntVector(), d["order"].toInt(),
-                       d["dt"].toDouble(), d["gravity"].toDoubleVector(), d["drag"].toDouble(),
-                       d["mass_threshold"].toDouble(), d["wall_kind"].toIntVector(), d["wall_band"].toIntVector(),
-                       d["clamp"].toBool(), d["tiles"].toInt());
-    return with_nones({std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g),
-                       std::get<5>(g), std::get<6>(g)},
-                      12);
+    const auto [gx, gv, gC, gF] = substep_cotangents(grads, s);
+    auto g = call_substep_op(MPMTORCH_OP(SubstepBackwardSig, "mpmtorch::substep_backward"), SubstepScalars::load(ctx),
+                             gx, gv, gC, gF, s[7], s[8], s[0], s[1], s[2], s[3], s[4], s[5], s[6]);
+    // Inputs: x, v, C, F, stress, mass, vol, the scalars.
+    return {std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g), std::get<5>(g),
+            std::get<6>(g), Tensor()};
   }
 };
 
@@ -241,66 +218,37 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> substep_autograd(
     const Tensor& x, const Tensor& v, const Tensor& C, const Tensor& F, const Tensor& stress, const Tensor& mass,
     const Tensor& vol, Floats origin, double dx, Ints res, int64_t order, double dt, Floats gravity, double drag,
     double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp, int64_t tiles) {
-  auto out = Substep::apply(x, v, C, F, stress, mass, vol, origin.vec(), dx, res.vec(), order, dt, gravity.vec(),
-                            drag, mass_threshold, wall_kind.vec(), wall_band.vec(), clamp, tiles);
+  auto out = Substep::apply(x, v, C, F, stress, mass, vol,
+                            SubstepScalars::of(origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind,
+                                               wall_band, clamp, tiles));
   return {out[0], out[1], out[2], out[3]};
 }
 
 // ------------------------------------------------------------------------------------------------ substep_elastic
 
-using SubstepElasticSig = std::tuple<Tensor, Tensor, Tensor, Tensor>(
-    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
-    const Tensor&, const Tensor&, Floats, double, Ints, int64_t, double, Floats, double, double, Ints, Ints, bool,
-    int64_t);
-using SubstepElasticBackwardSig = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>(
-    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
-    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
-    const Tensor&, Floats, double, Ints, int64_t, double, Floats, double, double, Ints, Ints, bool, int64_t);
-
 struct SubstepElastic : torch::autograd::Function<SubstepElastic> {
   static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& v, const Tensor& C,
                                const Tensor& F, const Tensor& mu, const Tensor& lam, const Tensor& material,
-                               const Tensor& mass, const Tensor& vol, std::vector<double> origin, double dx,
-                               std::vector<int64_t> res, int64_t order, double dt, std::vector<double> gravity,
-                               double drag, double mass_threshold, std::vector<int64_t> wall_kind,
-                               std::vector<int64_t> wall_band, bool clamp, int64_t tiles) {
+                               const Tensor& mass, const Tensor& vol, const SubstepScalars& a) {
     at::AutoDispatchBelowADInplaceOrView below;
-    auto out = MPMTORCH_OP(SubstepElasticSig, "mpmtorch::substep_elastic")
-                   .call(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
-                         mass_threshold, wall_kind, wall_band, clamp, tiles);
+    auto out = call_substep_op(MPMTORCH_OP(SubstepElasticSig, "mpmtorch::substep_elastic"), a, x, v, C, F, mu, lam,
+                               material, mass, vol);
     // Per step only x, v, C, F are new (v_new and C_new are the next step's v and C; mu, lam, material, mass and
     // vol are the rollout's): 12 numbers per 2D particle-step, the stress is recomputed in the backward.
     ctx->save_for_backward({x, v, C, F, mu, lam, material, mass, vol, std::get<1>(out), std::get<2>(out)});
-    auto& d = ctx->saved_data;
-    d["origin"] = origin;
-    d["dx"] = dx;
-    d["res"] = res;
-    d["order"] = order;
-    d["dt"] = dt;
-    d["gravity"] = gravity;
-    d["drag"] = drag;
-    d["mass_threshold"] = mass_threshold;
-    d["wall_kind"] = wall_kind;
-    d["wall_band"] = wall_band;
-    d["clamp"] = clamp;
-    d["tiles"] = tiles;
+    a.save(ctx);
     return {std::get<0>(out), std::get<1>(out), std::get<2>(out), std::get<3>(out)};
   }
 
   static variable_list backward(AutogradContext* ctx, variable_list grads) {
     const auto s = ctx->get_saved_variables();  // x, v, C, F, mu, lam, material, mass, vol, v_new, C_new
-    auto& d = ctx->saved_data;
-    auto g = MPMTORCH_OP(SubstepElasticBackwardSig, "mpmtorch::substep_elastic_backward")
-                 .call(cotangent(grads[0], s[0]), cotangent(grads[1], s[1]), cotangent(grads[2], s[2]),
-                       cotangent(grads[3], s[3]), s[9], s[10], s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8],
-                       d["origin"].toDoubleVector(), d["dx"].toDouble(), d["res"].toIntVector(), d["order"].toInt(),
-                       d["dt"].toDouble(), d["gravity"].toDoubleVector(), d["drag"].toDouble(),
-                       d["mass_threshold"].toDouble(), d["wall_kind"].toIntVector(), d["wall_band"].toIntVector(),
-                       d["clamp"].toBool(), d["tiles"].toInt());
-    // Inputs: x, v, C, F, mu, lam, material (no gradient), mass, vol, then 12 non-tensor arguments.
-    return with_nones({std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g),
-                       std::get<5>(g), Tensor(), std::get<6>(g), std::get<7>(g)},
-                      12);
+    const auto [gx, gv, gC, gF] = substep_cotangents(grads, s);
+    auto g = call_substep_op(MPMTORCH_OP(SubstepElasticBackwardSig, "mpmtorch::substep_elastic_backward"),
+                             SubstepScalars::load(ctx), gx, gv, gC, gF, s[9], s[10], s[0], s[1], s[2], s[3], s[4],
+                             s[5], s[6], s[7], s[8]);
+    // Inputs: x, v, C, F, mu, lam, material (no gradient), mass, vol, the scalars.
+    return {std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g), std::get<5>(g),
+            Tensor(),       std::get<6>(g), std::get<7>(g), Tensor()};
   }
 };
 
@@ -309,9 +257,91 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> substep_elastic_autograd(
     const Tensor& material, const Tensor& mass, const Tensor& vol, Floats origin, double dx, Ints res, int64_t order,
     double dt, Floats gravity, double drag, double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp,
     int64_t tiles) {
-  auto out = SubstepElastic::apply(x, v, C, F, mu, lam, material, mass, vol, origin.vec(), dx, res.vec(), order, dt,
-                                   gravity.vec(), drag, mass_threshold, wall_kind.vec(), wall_band.vec(), clamp,
-                                   tiles);
+  auto out = SubstepElastic::apply(x, v, C, F, mu, lam, material, mass, vol,
+                                   SubstepScalars::of(origin, dx, res, order, dt, gravity, drag, mass_threshold,
+                                                      wall_kind, wall_band, clamp, tiles));
+  return {out[0], out[1], out[2], out[3]};
+}
+
+// ------------------------------------------------------------------------------------------------ rollout_elastic
+
+using RolloutElasticSig = std::tuple<Tensor, Tensor, Tensor, Tensor>(
+    const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&,
+    const Tensor&, const Tensor&, Floats, double, Ints, int64_t, double, Floats, double, double, Ints, Ints, bool,
+    int64_t, int64_t);
+using RolloutElasticBackwardSig = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>(
+    const Tensor&, const Tensor&, const Tensor&, const Tensor&, at::TensorList, at::TensorList, at::TensorList,
+    at::TensorList, const Tensor&, const Tensor&, const Tensor&, const Tensor&, const Tensor&, Floats, double, Ints,
+    int64_t, double, Floats, double, double, Ints, Ints, bool, int64_t);
+
+// One autograd node for `steps` steps. It keeps what the steps' nodes would (each step's x, v, C, F and the final
+// v, C: 48 B per 2D particle-step in float32) and its backward runs the steps' backward ops in reverse.
+struct RolloutElastic : torch::autograd::Function<RolloutElastic> {
+  static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& v, const Tensor& C,
+                               const Tensor& F, const Tensor& mu, const Tensor& lam, const Tensor& material,
+                               const Tensor& mass, const Tensor& vol, const SubstepScalars& a, int64_t steps) {
+    at::AutoDispatchBelowADInplaceOrView below;
+    RolloutTrajectory t;
+    auto out = rollout_elastic_steps(x, v, C, F, mu, lam, material, mass, vol, a, steps, &t);
+    // Saved: mu, lam, material, mass, vol, then x[0..K), F[0..K), v[0..K], C[0..K].
+    variable_list saved{mu, lam, material, mass, vol};
+    saved.insert(saved.end(), t.x.begin(), t.x.end());
+    saved.insert(saved.end(), t.F.begin(), t.F.end());
+    saved.insert(saved.end(), t.v.begin(), t.v.end());
+    saved.insert(saved.end(), t.C.begin(), t.C.end());
+    ctx->save_for_backward(saved);
+    ctx->saved_data["steps"] = steps;
+    a.save(ctx);
+    return {std::get<0>(out), std::get<1>(out), std::get<2>(out), std::get<3>(out)};
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const auto s = ctx->get_saved_variables();
+    const int64_t K = ctx->saved_data["steps"].toInt();
+    if (K == 0) {  // the outputs were copies of the inputs
+      return {grads[0], grads[1], grads[2], grads[3], Tensor(), Tensor(), Tensor(), Tensor(), Tensor(), Tensor(),
+              Tensor()};
+    }
+    const auto first = s.begin() + 5;
+    const std::vector<Tensor> xs(first, first + K), Fs(first + K, first + 2 * K), vs(first + 2 * K, first + 3 * K + 1),
+        Cs(first + 3 * K + 1, first + 4 * K + 2);
+    auto g = call_rollout_backward(ctx, cotangent(grads[0], xs[K - 1]), cotangent(grads[1], vs[K]),
+                                   cotangent(grads[2], Cs[K]), cotangent(grads[3], Fs[K - 1]), xs, vs, Cs, Fs, s);
+    // Inputs: x, v, C, F, mu, lam, material (no gradient), mass, vol, the scalars, steps.
+    return {std::get<0>(g), std::get<1>(g), std::get<2>(g), std::get<3>(g), std::get<4>(g), std::get<5>(g),
+            Tensor(),       std::get<6>(g), std::get<7>(g), Tensor(),       Tensor()};
+  }
+
+ private:
+  static std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> call_rollout_backward(
+      AutogradContext* ctx, const Tensor& gx, const Tensor& gv, const Tensor& gC, const Tensor& gF,
+      const std::vector<Tensor>& xs, const std::vector<Tensor>& vs, const std::vector<Tensor>& Cs,
+      const std::vector<Tensor>& Fs, const variable_list& s) {
+    const SubstepScalars a = SubstepScalars::load(ctx);
+    return MPMTORCH_OP(RolloutElasticBackwardSig, "mpmtorch::rollout_elastic_backward")
+        .call(gx, gv, gC, gF, xs, vs, Cs, Fs, s[0], s[1], s[2], s[3], s[4], a.origin, a.dx, a.res, a.order, a.dt,
+              a.gravity, a.drag, a.mass_threshold, a.wall_kind, a.wall_band, a.clamp, a.tiles);
+  }
+};
+
+std::tuple<Tensor, Tensor, Tensor, Tensor> rollout_elastic_autograd(
+    const Tensor& x, const Tensor& v, const Tensor& C, const Tensor& F, const Tensor& mu, const Tensor& lam,
+    const Tensor& material, const Tensor& mass, const Tensor& vol, Floats origin, double dx, Ints res, int64_t order,
+    double dt, Floats gravity, double drag, double mass_threshold, Ints wall_kind, Ints wall_band, bool clamp,
+    int64_t tiles, int64_t steps) {
+  const bool records = torch::autograd::GradMode::is_enabled() &&
+                       (x.requires_grad() || v.requires_grad() || C.requires_grad() || F.requires_grad() ||
+                        mu.requires_grad() || lam.requires_grad() || mass.requires_grad() || vol.requires_grad());
+  if (!records) {  // nothing to differentiate: the composite op, which keeps no trajectory
+    at::AutoDispatchBelowADInplaceOrView below;
+    return MPMTORCH_OP(RolloutElasticSig, "mpmtorch::rollout_elastic")
+        .call(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag, mass_threshold,
+              wall_kind, wall_band, clamp, tiles, steps);
+  }
+  auto out = RolloutElastic::apply(x, v, C, F, mu, lam, material, mass, vol,
+                                   SubstepScalars::of(origin, dx, res, order, dt, gravity, drag, mass_threshold,
+                                                      wall_kind, wall_band, clamp, tiles),
+                                   steps);
   return {out[0], out[1], out[2], out[3]};
 }
 
@@ -324,6 +354,7 @@ TORCH_LIBRARY_IMPL(mpmtorch, Autograd, m) {
   m.impl("kirchhoff_stress", &kirchhoff_stress_autograd);
   m.impl("substep", &substep_autograd);
   m.impl("substep_elastic", &substep_elastic_autograd);
+  m.impl("rollout_elastic", &rollout_elastic_autograd);
 }
 
 }  // namespace mpmtorch

@@ -114,4 +114,19 @@ TORCH_LIBRARY(mpmtorch, m) {
       "Tensor mass, Tensor vol, float[] origin, float dx, int[] res, int order, float dt, float[] gravity, "
       "float drag, float mass_threshold, int[] wall_kind, int[] wall_band, bool clamp, int tiles=1) "
       "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  // `steps` substep_elastic steps in one call (csrc/rollout.cpp): one op and one autograd node for a stretch of
+  // steps. Its backward takes the trajectory: each step's x and F (steps each), each step's v and C and the final
+  // ones (steps + 1 each), and returns the gradients substep_elastic_backward does, summed over the steps for mu,
+  // lam, mass and vol.
+  m.def(
+      "rollout_elastic(Tensor x, Tensor v, Tensor C, Tensor F, Tensor mu, Tensor lam, Tensor material, Tensor mass, "
+      "Tensor vol, float[] origin, float dx, int[] res, int order, float dt, float[] gravity, float drag, "
+      "float mass_threshold, int[] wall_kind, int[] wall_band, bool clamp, int tiles, int steps) "
+      "-> (Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "rollout_elastic_backward(Tensor grad_x, Tensor grad_v, Tensor grad_C, Tensor grad_F, Tensor[] xs, "
+      "Tensor[] vs, Tensor[] Cs, Tensor[] Fs, Tensor mu, Tensor lam, Tensor material, Tensor mass, Tensor vol, "
+      "float[] origin, float dx, int[] res, int order, float dt, float[] gravity, float drag, float mass_threshold, "
+      "int[] wall_kind, int[] wall_band, bool clamp, int tiles) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }

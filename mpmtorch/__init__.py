@@ -33,7 +33,16 @@ from .physics.materials import (  # noqa: E402
     TorchStress,
     lame_parameters,
 )
-from .ops.functions import BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, substep, substep_elastic  # noqa: E402
+from .ops.functions import (  # noqa: E402
+    BACKENDS,
+    g2p,
+    kirchhoff_stress,
+    p2g,
+    p2g_mass,
+    rollout_elastic,
+    substep,
+    substep_elastic,
+)
 from .physics.particles import Particles, State  # noqa: E402
 from .physics.simulator import Body, Rollout, Simulator  # noqa: E402
 from .physics.batched import BatchedRollout, BatchedScenes  # noqa: E402
@@ -46,6 +55,6 @@ __all__ = [
     "ControlSchedule", "Controls", "FControl", "FixedCorotated",
     "Fluid", "Grid", "Material", "MaterialControl", "NeoHookean", "NonFiniteError", "OutOfDomainError", "Particles",
     "Rollout", "SimulationError", "Simulator", "Snow", "StabilityWarning", "State", "TorchStress", "Wall", "Walls",
-    "apply_control", "cfl_dt", "g2p", "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "substep",
-    "substep_elastic",
+    "apply_control", "cfl_dt", "g2p", "kirchhoff_stress", "lame_parameters", "p2g", "p2g_mass", "rollout_elastic",
+    "substep", "substep_elastic",
 ]

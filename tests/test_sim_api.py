@@ -161,6 +161,15 @@ def test_unused_features_cost_nothing(grad):
     plain = Simulator(GRID, [FixedCorotated()], dt=5e-4)
     declared = Simulator(GRID, [FixedCorotated(), Snow(), TorchStress(lambda F, mu, lam: 0 * F)], dt=5e-4,
                          gravity=(0.0, 0.0), drag=0.0)
+    # Run as one multi-step op per rollout (Simulator.batch_steps), both scenes dispatch one rollout_elastic op per
+    # rollout, so nothing per step, where its steps run inside the op; with gradients the op's autograd node runs the
+    # steps' substep_elastic ops (one per step) through the dispatcher, and one backward op per rollout.
+    ops_plain, bytes_plain = per_step_ops(plain, p, None, grad)
+    ops_declared, bytes_declared = per_step_ops(declared, p, ControlSchedule({}, "add"), grad)
+    assert ops_declared == ops_plain and bytes_declared == bytes_plain
+    assert +ops_plain == (Counter({"mpmtorch.substep_elastic.default": 5}) if grad else Counter())
+    # Step by step, what a step dispatches:
+    plain.batch_steps = declared.batch_steps = False
     ops_plain, bytes_plain = per_step_ops(plain, p, None, grad)
     ops_declared, bytes_declared = per_step_ops(declared, p, ControlSchedule({}, "add"), grad)
     assert ops_declared == ops_plain
@@ -172,8 +181,9 @@ def test_unused_features_cost_nothing(grad):
         assert ops_plain["mpmtorch.substep_elastic_backward.default"] == 5
         print("ops per 5 steps with backward:", dict(ops_plain))
     # Gravity and drag are parameters of the fused substep, not extra ops.
-    ops_gravity, _ = per_step_ops(Simulator(GRID, [FixedCorotated()], dt=5e-4, gravity=(0, -9.8), drag=1.0), p,
-                                  None, grad)
+    with_gravity = Simulator(GRID, [FixedCorotated()], dt=5e-4, gravity=(0, -9.8), drag=1.0)
+    with_gravity.batch_steps = False
+    ops_gravity, _ = per_step_ops(with_gravity, p, None, grad)
     assert ops_gravity == ops_plain
     plain.fuse_stress = declared.fuse_stress = False
     ops_plain, bytes_plain = per_step_ops(plain, p, None, grad)

@@ -9,7 +9,7 @@
 //   (in.tau null: the stress is the built-in materials' of F, evaluated in the kernel)
 // with `out` / `gF` zero-initialised for the backward unless B::kWritesEveryOutput (then uninitialised: B writes
 // every element). The forward reports a non-finite output as kNonFiniteOutput with the particle index; which output
-// (v', C' or F') is decided here, once.
+// (v', C' or F') is decided here, once (name_non_finite_output).
 #pragma once
 
 #include <ATen/ATen.h>
@@ -108,6 +108,43 @@ inline void check_substep_elastic_inputs(const char* op, const at::Tensor& x, co
   check_material_inputs(op, F, mu, lam, material);
 }
 
+// The backward ops' cotangents of (x', v', C', F'), made contiguous, and the forward's v', C' they read: checked
+// once for both backward ops.
+struct SubstepCotangents {
+  at::Tensor x, v, C, F;
+
+  template <typename T, int D>
+  SubstepGradsIn<T, D> grads_in() const {
+    return {x.data_ptr<T>(), v.data_ptr<T>(), C.data_ptr<T>(), F.data_ptr<T>()};
+  }
+};
+
+inline SubstepCotangents check_substep_cotangents(const char* op, const at::Tensor& grad_x_new,
+                                                  const at::Tensor& grad_v_new, const at::Tensor& grad_C_new,
+                                                  const at::Tensor& grad_F_new, const at::Tensor& v_new,
+                                                  const at::Tensor& C_new, const at::Tensor& x, int64_t D) {
+  const int64_t n = x.size(0);
+  SubstepCotangents c{grad_x_new.contiguous(), grad_v_new.contiguous(), grad_C_new.contiguous(),
+                      grad_F_new.contiguous()};
+  check_particles(op, "grad_x_new", c.x, n, {D}, x);
+  check_particles(op, "grad_v_new", c.v, n, {D}, x);
+  check_particles(op, "grad_C_new", c.C, n, {D, D}, x);
+  check_particles(op, "grad_F_new", c.F, n, {D, D}, x);
+  check_particles(op, "v_new", v_new, n, {D}, x);
+  check_particles(op, "C_new", C_new, n, {D, D}, x);
+  return c;
+}
+
+// A forward kernel reports a non-finite output with the particle only; which output it was is named here: v' first,
+// since x' = x + dt v' and F' = (I + dt C') F inherit a bad v' or C'.
+inline void name_non_finite_output(Status& st, const at::Tensor& v_new, const at::Tensor& C_new) {
+  if (st.kind != StatusKind::kNonFiniteOutput) return;
+  const int64_t p = st.index;
+  st.argument = !v_new[p].isfinite().all().item<bool>()   ? StatusArg::kVNew
+                : !C_new[p].isfinite().all().item<bool>() ? StatusArg::kCNew
+                                                          : StatusArg::kFNew;
+}
+
 template <typename T>
 ElasticInputs<T> elastic_inputs(const at::Tensor& mu, const at::Tensor& lam, const at::Tensor& material) {
   return {mu.data_ptr<T>(), lam.data_ptr<T>(), material.data_ptr<int32_t>()};
@@ -171,13 +208,7 @@ struct SubstepOps {
                                               F.data_ptr<T>(), g, a.template grid_update<T, kD>(),
                                               static_cast<T>(dt), clamp, out);
       });
-      if (st.kind == StatusKind::kNonFiniteOutput) {
-        // v' first: x' = x + dt v' and F' = (I + dt C') F inherit a bad v' or C'.
-        const int64_t p = st.index;
-        st.argument = !v_new[p].isfinite().all().item<bool>()   ? StatusArg::kVNew
-                      : !C_new[p].isfinite().all().item<bool>() ? StatusArg::kCNew
-                                                                : StatusArg::kFNew;
-      }
+      name_non_finite_output(st, v_new, C_new);
       raise_if_failed(op, st, x);
     });
     return {x_new, v_new, C_new, F_new};
@@ -198,14 +229,8 @@ struct SubstepOps {
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
     const int64_t n = x.size(0);
-    const auto gxn = grad_x_new.contiguous(), gvn = grad_v_new.contiguous(), gCn = grad_C_new.contiguous(),
-               gFn = grad_F_new.contiguous();
-    check_particles(op, "grad_x_new", gxn, n, {D}, x);
-    check_particles(op, "grad_v_new", gvn, n, {D}, x);
-    check_particles(op, "grad_C_new", gCn, n, {D, D}, x);
-    check_particles(op, "grad_F_new", gFn, n, {D, D}, x);
-    check_particles(op, "v_new", v_new, n, {D}, x);
-    check_particles(op, "C_new", C_new, n, {D, D}, x);
+    const SubstepCotangents cot =
+        check_substep_cotangents(op, grad_x_new, grad_v_new, grad_C_new, grad_F_new, v_new, C_new, x, D);
     const auto guard = B::guard(x);
     at::Tensor gx = output_like<B>(x), gv = output_like<B>(v), gC = output_like<B>(C), gF = output_like<B>(F),
          gtau = output_like<B>(stress), gm = output_like<B>(mass), gvol = output_like<B>(vol);
@@ -215,7 +240,7 @@ struct SubstepOps {
       constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
       check_tiles<T, kO>(op, a, x);
       const auto g = a.template grid<T, kD>(op);
-      const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
+      const SubstepGradsIn<T, kD> gin = cot.template grads_in<T, kD>();
       const P2GGrads<T, kD> out{gx.data_ptr<T>(),   gv.data_ptr<T>(), gC.data_ptr<T>(),
                                 gtau.data_ptr<T>(), gm.data_ptr<T>(), gvol.data_ptr<T>()};
       const Status st = allocate(op, [&] {
@@ -266,12 +291,7 @@ struct SubstepOps {
                                                         g, a.template grid_update<T, kD>(), static_cast<T>(dt),
                                                         clamp, out);
         });
-        if (st.kind == StatusKind::kNonFiniteOutput) {
-          const int64_t p = st.index;
-          st.argument = !v_new[p].isfinite().all().item<bool>()   ? StatusArg::kVNew
-                        : !C_new[p].isfinite().all().item<bool>() ? StatusArg::kCNew
-                                                                  : StatusArg::kFNew;
-        }
+        name_non_finite_output(st, v_new, C_new);
         raise_if_failed(op, st, status_tensor(st, x, F, material));
       });
       return {x_new, v_new, C_new, F_new};
@@ -305,14 +325,8 @@ struct SubstepOps {
       return {gx, gv, gC, gF + gF_stress, gmu, glam, gm, gvol};
     } else {
       const int64_t n = x.size(0);
-      const auto gxn = grad_x_new.contiguous(), gvn = grad_v_new.contiguous(), gCn = grad_C_new.contiguous(),
-                 gFn = grad_F_new.contiguous();
-      check_particles(op, "grad_x_new", gxn, n, {D}, x);
-      check_particles(op, "grad_v_new", gvn, n, {D}, x);
-      check_particles(op, "grad_C_new", gCn, n, {D, D}, x);
-      check_particles(op, "grad_F_new", gFn, n, {D, D}, x);
-      check_particles(op, "v_new", v_new, n, {D}, x);
-      check_particles(op, "C_new", C_new, n, {D, D}, x);
+      const SubstepCotangents cot =
+          check_substep_cotangents(op, grad_x_new, grad_v_new, grad_C_new, grad_F_new, v_new, C_new, x, D);
       const auto guard = B::guard(x);
       at::Tensor gx = output_like<B>(x), gv = output_like<B>(v), gC = output_like<B>(C), gF = output_like<B>(F),
                  gmu = output_like<B>(mu), glam = output_like<B>(lam), gm = output_like<B>(mass),
@@ -323,7 +337,7 @@ struct SubstepOps {
         constexpr int kD = decltype(types)::kD, kO = decltype(types)::kO;
         check_tiles<T, kO>(op, a, x);
         const auto g = a.template grid<T, kD>(op);
-        const SubstepGradsIn<T, kD> gin{gxn.data_ptr<T>(), gvn.data_ptr<T>(), gCn.data_ptr<T>(), gFn.data_ptr<T>()};
+        const SubstepGradsIn<T, kD> gin = cot.template grads_in<T, kD>();
         const P2GGrads<T, kD> out{gx.data_ptr<T>(), gv.data_ptr<T>(), gC.data_ptr<T>(),
                                   nullptr,          gm.data_ptr<T>(), gvol.data_ptr<T>()};
         ParticleInputs<T, kD> in = particle_inputs<T, kD>(x, v, C, F, mass, vol);

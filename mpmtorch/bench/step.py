@@ -17,7 +17,9 @@ Every row reports
 ``python -m mpmtorch.bench.step --grids 128 --threads 1`` prints a table with the reference / compiled ratio;
 ``--json`` prints one JSON object per row instead. ``--small`` times the small scene instead: a disk of radius
 SMALL_RADIUS (2 cells of the 64-cell grid: ~50 particles there), whose time per step is the fixed per-step cost of
-the step path (per-call work, grid passes, Python and autograd), rows named "step-small".
+the step path (per-call work, grid passes, Python and autograd), rows named "step-small". ``--step-by-step`` runs
+every step as its own op (Simulator.batch_steps = False) instead of a rollout's stretches of steps as one op: the
+rows then say batch_steps false.
 """
 
 from __future__ import annotations
@@ -66,10 +68,12 @@ def _forward_backward(sim: Simulator, body: Particles, steps: int, weights, save
 
 def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: Optional[int] = None,
                    repeats: int = 3, dtype: torch.dtype = torch.float32,
-                   backends: Sequence[str] = ("compiled", "reference"), small: bool = False) -> list[dict]:
+                   backends: Sequence[str] = ("compiled", "reference"), small: bool = False,
+                   batch_steps: bool = True) -> list[dict]:
     """Time a T-step rollout of the elastic disk on each grid and backend; see the module docstring for the scene
     and the meaning of every key. ``threads`` sets torch.set_num_threads for the run (restored after); ``small``
-    times the disk of radius SMALL_RADIUS instead (rows named "step-small")."""
+    times the disk of radius SMALL_RADIUS instead (rows named "step-small"); ``batch_steps`` False runs every step as
+    its own op (Simulator.batch_steps)."""
     if steps < 1 or repeats < 1:
         raise ValueError(f"step_benchmark: steps and repeats must be >= 1, got {steps}, {repeats}")
     if isinstance(dtype, str):
@@ -88,6 +92,7 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
             weights = _loss_weights(body)
             for backend in backends:
                 sim = Simulator(grid, [FixedCorotated()], dt=dt, gravity=(0.0, -9.8), backend=backend)
+                sim.batch_steps = batch_steps
                 _forward(sim, body, WARMUP_STEPS)
                 _forward_backward(sim, body, WARMUP_STEPS, weights)
                 fwd, fwd_cpu = median_ms(lambda: _forward(sim, body, steps), repeats)
@@ -101,6 +106,7 @@ def step_benchmark(grids: Sequence[int] = (64, 128), steps: int = 200, threads: 
                     "forward_total_ms": fwd, "forward_backward_total_ms": fb,
                     "forward_cpu_ms": fwd_cpu / steps, "forward_backward_cpu_ms": fb_cpu / steps,
                     "peak_mem_mb": saved.nbytes / 1e6, "repeats": repeats, "cpu_kernels": cpu_kernel_level(),
+                    "batch_steps": batch_steps,
                 })
     finally:
         torch.set_num_threads(old_threads)
@@ -144,10 +150,13 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--backends", nargs="+", default=["compiled", "reference"], choices=["compiled", "reference"])
     ap.add_argument("--small", action="store_true",
                     help=f"the small scene (disk radius {SMALL_RADIUS:g}: ~50 particles on a 64-cell grid)")
+    ap.add_argument("--step-by-step", action="store_true",
+                    help="every step as its own op (Simulator.batch_steps = False), not stretches of steps as one op")
     ap.add_argument("--json", action="store_true", help="one JSON object per row")
     args = ap.parse_args(argv)
     rows = step_benchmark(grids=args.grids, steps=args.steps, threads=args.threads, repeats=args.repeats,
-                          dtype=args.dtype, backends=args.backends, small=args.small)
+                          dtype=args.dtype, backends=args.backends, small=args.small,
+                          batch_steps=not args.step_by_step)
     print_rows(rows, args.json, format_table)
 
 

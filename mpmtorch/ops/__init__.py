@@ -6,10 +6,10 @@ the op's non-tensor argument groups (``SubstepParams``); ``mpmtorch.ops.errors``
 """
 
 from .errors import NonFiniteInputError, NonFiniteOutputError, OpError, OutOfGridError
-from .functions import (BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, substep, substep_elastic,
-                        substep_elastic_with, substep_with)
+from .functions import (BACKENDS, g2p, kirchhoff_stress, p2g, p2g_mass, rollout_elastic, rollout_elastic_with,
+                        substep, substep_elastic, substep_elastic_with, substep_with)
 from .params import GridSpec, GridUpdate, SubstepParams
 
 __all__ = ["BACKENDS", "GridSpec", "GridUpdate", "NonFiniteInputError", "NonFiniteOutputError", "OpError",
-           "OutOfGridError", "SubstepParams", "g2p", "kirchhoff_stress", "p2g", "p2g_mass", "substep", "substep_elastic",
-           "substep_elastic_with", "substep_with"]
+           "OutOfGridError", "SubstepParams", "g2p", "kirchhoff_stress", "p2g", "p2g_mass", "rollout_elastic",
+           "rollout_elastic_with", "substep", "substep_elastic", "substep_elastic_with", "substep_with"]

@@ -35,7 +35,7 @@ from . import reference
 from .params import GridSpec, GridUpdate, SubstepParams, check_dt, check_tiles
 
 __all__ = ["p2g", "g2p", "p2g_mass", "kirchhoff_stress", "substep", "substep_with", "substep_elastic",
-           "substep_elastic_with", "BACKENDS"]
+           "substep_elastic_with", "rollout_elastic", "rollout_elastic_with", "BACKENDS"]
 
 BACKENDS = ("compiled", "reference")
 DIMS = (2, 3)
@@ -231,6 +231,18 @@ def register() -> None:
         return (torch.empty_like(x), torch.empty_like(v), torch.empty_like(C), torch.empty_like(F),
                 torch.empty_like(mu), torch.empty_like(lam), torch.empty_like(mass), torch.empty_like(vol))
 
+    @torch.library.register_fake("mpmtorch::rollout_elastic")
+    def _(x, v, C, F, mu, lam, material, mass, vol, *args):
+        _same_device("rollout_elastic", x=x, v=v, C=C, F=F, mu=mu, lam=lam, material=material, mass=mass, vol=vol)
+        return torch.empty_like(x), torch.empty_like(v), torch.empty_like(C), torch.empty_like(F)
+
+    @torch.library.register_fake("mpmtorch::rollout_elastic_backward")
+    def _(gx, gv, gC, gF, xs, vs, Cs, Fs, mu, lam, material, mass, vol, *args):
+        _same_device("rollout_elastic_backward", gx=gx, gv=gv, gC=gC, gF=gF, mu=mu, lam=lam, material=material,
+                     mass=mass, vol=vol)
+        return (torch.empty_like(gx), torch.empty_like(gv), torch.empty_like(gC), torch.empty_like(gF),
+                torch.empty_like(mu), torch.empty_like(lam), torch.empty_like(mass), torch.empty_like(vol))
+
 
 class StressFunction:
     """``StressFunction.apply(F, mu, lam, material, ())``: the compiled stress op with typed errors, in the call form
@@ -389,3 +401,57 @@ def substep_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params: Subst
         return _compiled("substep_elastic", dict(x=x, v=v, C=C, F=F, mu=mu, lam=lam, material=material, mass=mass,
                                                  vol=vol), params.args())
     return reference.substep_elastic(x, v, C, F, mu, lam, material, mass, vol, *params.args())
+
+
+def rollout_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                    mass_threshold, wall_kind, wall_band, clamp, tiles: int = 1, *, steps: int,
+                    backend: str = "compiled"):
+    """``steps`` :func:`substep_elastic` steps in one op: returns the state (x, v, C, F) after them. One op and one
+    autograd node for all the steps (its backward runs the steps' backward ops in reverse from the trajectory it
+    keeps: the same bytes per particle-step as the steps' nodes), so a rollout of small scenes no longer pays the
+    Python, dispatcher and autograd cost of a step each step. The same bits as the steps one by one. Differentiable
+    in x, v, C, F, mu, lam, mass and vol. :class:`mpmtorch.Simulator` uses it for the stretches of a rollout where
+    nothing in Python acts between steps.
+    """
+    op = "mpmtorch.rollout_elastic"
+    _check_backend(op, backend)
+    n, D = _check_positions(op, x)
+    grid = GridSpec.checked(op, origin, dx, res, order, D)
+    params = SubstepParams(grid, GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D),
+                           bool(clamp), check_tiles(op, tiles, grid.res, grid.order))
+    for name, t, shape in (("v", v, (n, D)), ("C", C, (n, D, D)), ("F", F, (n, D, D)), ("mass", mass, (n,)),
+                           ("vol", vol, (n,))):
+        _check_tensor(op, name, t, shape, x)
+    _check_materials(op, F, mu, lam, material)
+    return rollout_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params, steps, backend=backend)
+
+
+def rollout_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params: SubstepParams, steps: int, *,
+                         backend: str = "compiled"):
+    """:func:`rollout_elastic` with its scalars as one checked :class:`SubstepParams` (see :func:`substep_with`).
+    Under a torch.func transform the steps run one by one (the multi-step op has no transform rules)."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"mpmtorch.rollout_elastic: steps must be an int >= 0, got {steps!r}")
+    if backend != "compiled" or torch._C._functorch.maybe_current_level() is not None:
+        for _ in range(steps):
+            x, v, C, F = substep_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params, backend=backend)
+        return (x.clone(), v.clone(), C.clone(), F.clone()) if steps == 0 else (x, v, C, F)
+    op = _OPS.get("rollout_elastic")
+    if op is None:
+        op = _OPS["rollout_elastic"] = torch.ops.mpmtorch.rollout_elastic.default
+    try:
+        return op(x, v, C, F, mu, lam, material, mass, vol, *params.args(), steps)
+    except ValueError as exc:
+        # The op names the step; its error is the step's op's: replay the steps one by one (the same bits) to raise
+        # that step's typed error, with the step noted.
+        xs, vs, Cs, Fs = (t.detach() for t in (x, v, C, F))
+        with torch.no_grad():
+            for k in range(steps):
+                try:
+                    xs, vs, Cs, Fs = substep_elastic_with(xs, vs, Cs, Fs, mu.detach(), lam.detach(), material,
+                                                          mass.detach(), vol.detach(), params)
+                except errors.OpError as step_exc:
+                    step_exc.add_note(f"at step {k} of the {steps} steps of mpmtorch.rollout_elastic")
+                    raise step_exc from exc
+        raise
+

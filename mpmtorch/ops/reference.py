@@ -27,6 +27,7 @@ from .stencil import margins, width
 
 __all__ = [
     "substep_elastic",
+    "rollout_elastic",
     "bspline_weights",
     "p2g",
     "g2p",
@@ -303,3 +304,15 @@ def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, o
     compiled op."""
     return substep(x, v, C, F, kirchhoff_stress(F, mu, lam, material), mass, vol, origin, dx, res, order, dt, gravity,
                    drag, mass_threshold, wall_kind, wall_band, clamp, tiles)
+
+
+def rollout_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                    mass_threshold, wall_kind, wall_band, clamp, tiles=1, steps=1):
+    """``steps`` :func:`substep_elastic` steps, the twin of the compiled multi-step op (its outputs never alias its
+    inputs, also for steps = 0)."""
+    if steps == 0:
+        return x.clone(), v.clone(), C.clone(), F.clone()
+    for _ in range(steps):
+        x, v, C, F = substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity,
+                                     drag, mass_threshold, wall_kind, wall_band, clamp, tiles)
+    return x, v, C, F

@@ -47,7 +47,7 @@ from ..ops.extension import require
 from .grid import Grid, Wall, Walls
 from .materials import FixedCorotated, Material, lame_parameters
 from ..ops.errors import NonFiniteInputError, NonFiniteOutputError, OpError, OutOfGridError
-from ..ops.functions import BACKENDS, StressFunction, substep_elastic_with, substep_with
+from ..ops.functions import BACKENDS, StressFunction, rollout_elastic_with, substep_elastic_with, substep_with
 from ..ops.params import SubstepParams
 from .particles import Particles, State
 from .stability import NonFiniteError, OutOfDomainError, SimulationError, cfl_dt, check_dt
@@ -172,6 +172,38 @@ class _ControlChain:
         return state, body
 
 
+def _control_steps(controls) -> Optional[list]:
+    """The steps at which ``controls`` act (a Control's ``steps``; the union over a list), or None where some
+    control does not say (then a rollout runs step by step)."""
+    if controls is None:
+        return []
+    if isinstance(controls, _ControlChain):
+        steps = []
+        for c in controls.controls:
+            s = _control_steps(c)
+            if s is None:
+                return None
+            steps += s
+        return steps
+    steps = getattr(controls, "steps", None)
+    if isinstance(steps, (list, tuple)) and all(isinstance(k, int) for k in steps):
+        return list(steps)
+    return None
+
+
+def _stretch_end(t: int, end: int, cuts: Sequence[int], record_every: int) -> int:
+    """The end of the stretch of steps from t: the first cut (a control or kept step) after t, the next recorded
+    frame, or the rollout's end."""
+    stop = end
+    for k in cuts:
+        if k > t:
+            stop = min(stop, k)
+            break
+    if record_every:
+        stop = min(stop, (t // record_every + 1) * record_every)
+    return stop
+
+
 def _as_step_control(controls) -> Optional[StepControl]:
     if controls is None:
         return None
@@ -227,6 +259,9 @@ class Simulator(nn.Module):
     # Whether the compiled stress runs inside the substep op where the scene allows it (see :meth:`fuses_stress`). A
     # switch for comparisons (tests, benchmarks): both settings give the same bits at the baseline kernel level.
     fuse_stress: bool = True
+    # Whether a rollout runs a stretch of steps where nothing in Python acts between them as one multi-step op (see
+    # :meth:`batches_steps`). A switch for comparisons: both settings give the same bits.
+    batch_steps: bool = True
 
     def __init__(self, grid: Grid, materials: Sequence[Material] = (), dt: float = 1e-4,
                  gravity: Sequence[float] = (0.0, 0.0), drag: float = 0.0, walls: Optional[Walls] = None,
@@ -475,11 +510,7 @@ class Simulator(nn.Module):
         on the state before it (see :meth:`rollout`). Where the stress runs inside the substep op, see
         :meth:`fuses_stress`."""
         F = state.F
-        params = body.substep_params
-        if params is None:
-            params = body.substep_params = SubstepParams.build(
-                self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
-                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self._tiles)
+        params = self._substep_params(body)
         if self.fuses_stress(body):
             x, v, C, F_new = substep_elastic_with(state.x, state.v, state.C, F, body.mu, body.lam,
                                                   body.kernel_material, body.mass, body.vol, params)
@@ -498,6 +529,43 @@ class Simulator(nn.Module):
         for m, idx in body.reset_groups:
             F_new = F_new.index_copy(0, idx, m.reset(F_new[idx]))
         return State(x, v, C, F_new, plastic=plastic)
+
+    def _substep_params(self, body: Body) -> SubstepParams:
+        params = body.substep_params
+        if params is None:
+            params = body.substep_params = SubstepParams.build(
+                self.grid.origin, self.grid.dx, self.grid.res, self.order, self.dt, self.gravity, self.drag,
+                body.mass_threshold, self._wall_kind, self._wall_band, self.out_of_domain == "clamp", self._tiles)
+        return params
+
+    def batches_steps(self, body: Body, state: State) -> bool:
+        """Whether a rollout may run several steps as one op (``rollout_elastic``: one Python call and one autograd
+        node for a stretch of steps instead of one per step), where nothing happens in Python between them: the step
+        is the fused op alone (:meth:`fuses_stress`), with no plastic state, projection, F reset or per-step check
+        (:meth:`check_flags` is None) and no torch.func transform or torch.compile tracing. The rollout then cuts
+        stretches at control steps, kept and recorded steps and checkpoints, and runs step by step with ``on_step``.
+        The same bits as step by step; it saves the per-step cost of the Python call, the dispatcher and autograd
+        (~20 us a step: README, Speed). :attr:`batch_steps` = False turns it off."""
+        return (self.batch_steps and self.fuses_stress(body) and not state.plastic and not body.project_groups
+                and not body.reset_groups and not self._check_names(body)
+                and torch._C._functorch.maybe_current_level() is None and not torch.compiler.is_compiling())
+
+    def _batched_steps(self, state: State, body: Body, controls, t0: int, t1: int) -> tuple[State, Body]:
+        """Steps t0..t1-1 as one op; the controls act at t0 only (the caller cut the stretch at their steps)."""
+        acted, acted_body = (state, body) if controls is None else controls.act(t0, state, body)
+        try:
+            x, v, C, F = rollout_elastic_with(acted.x, acted.v, acted.C, acted.F, acted_body.mu, acted_body.lam,
+                                              acted_body.kernel_material, acted_body.mass, acted_body.vol,
+                                              self._substep_params(acted_body), t1 - t0)
+        except OpError:
+            # Step by step from the stretch's start (the same bits): raises the error of the step that fails, with
+            # its step number and input state, as a rollout without stretches does.
+            with torch.no_grad():
+                s, b = state.detach(), body
+                for t in range(t0, t1):
+                    s, b = self._checked_step(s, b, controls, t)
+            raise
+        return State(x, v, C, F, plastic=acted.plastic), acted_body
 
     def fuses_stress(self, body: Body) -> bool:
         """Whether a step runs the stress inside the substep op (``substep_elastic``: one op and one autograd node
@@ -550,6 +618,12 @@ class Simulator(nn.Module):
                 self._dt_reported = True
             check_dt(self.dt, limit, self.dt_policy)
         keep = set(int(k) for k in keep)
+        # Steps where something happens between steps in Python cut the stretches that run as one op.
+        stretches = on_step is None and not (checkpoint_every and torch.is_grad_enabled()) and \
+            self.batches_steps(body, state)
+        cuts = _control_steps(controls) if stretches else None
+        if cuts is not None:
+            cuts = sorted(set(cuts) | keep)
         out = Rollout(final=state)
         checks = None if self.check_every == 1 else _PendingChecks(self.check_every, start_step, state, body)
         t, end = start_step, start_step + steps
@@ -564,8 +638,12 @@ class Simulator(nn.Module):
             for k in sorted(keep):
                 if t < k < seg_end:
                     seg_end = k
+            if cuts is not None:
+                seg_end = _stretch_end(t, end, cuts, record_every)
             try:
-                if seg_end - t > 1:
+                if cuts is not None and seg_end - t > 1:
+                    state, body = self._batched_steps(state, body, controls, t, seg_end)
+                elif seg_end - t > 1:
                     state, body = self._checkpointed_segment(state, body, controls, t, seg_end, checks)
                 else:
                     state, body = self._checked_step(state, body, controls, t, checks)
