@@ -25,7 +25,7 @@ struct StripSchedule {
   static constexpr int64_t kBinChunk = 4096;
   // Phases of fewer particles scatter on the calling thread (a parallel region's wake-up and barrier cost several
   // microseconds, more than scattering a few hundred particles).
-  static constexpr int64_t kSerialPhase = 1024;
+  static constexpr int64_t kSerialPhase = 256;
 
   int64_t num_strips = 0;
   std::vector<int64_t> start;  // [num_strips + 1] offsets into order
