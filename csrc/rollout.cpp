@@ -1,6 +1,7 @@
 // The multi-step rollout op: `steps` substep_elastic steps in one call, and its backward op. A rollout that calls it
 // for a stretch of steps where nothing in Python acts between them (Simulator.rollout) pays the Python, dispatcher
-// and autograd cost of one op per stretch instead of one per step: ~20 us of a step's ~25 us with 50 particles.
+// and autograd cost of one op per stretch instead of one per step: with 50 particles, a step's forward fell from
+// 29-42 us to 9-12 us and its forward+backward from 79-108 us to 34-42 us (README, Speed).
 // Composite (one registration for every backend): both ops call substep_elastic / substep_elastic_backward through
 // the dispatcher, below autograd, so each backend's kernels serve them and the results are those kernels' bits.
 #include <ATen/ATen.h>

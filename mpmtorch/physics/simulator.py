@@ -260,7 +260,8 @@ class Simulator(nn.Module):
     # switch for comparisons (tests, benchmarks): both settings give the same bits at the baseline kernel level.
     fuse_stress: bool = True
     # Whether a rollout runs a stretch of steps where nothing in Python acts between them as one multi-step op (see
-    # :meth:`batches_steps`). A switch for comparisons: both settings give the same bits.
+    # :meth:`batches_steps`). A switch for comparisons: both settings give the same bits (parameter gradients to
+    # rounding where a rollout has several stretches).
     batch_steps: bool = True
 
     def __init__(self, grid: Grid, materials: Sequence[Material] = (), dt: float = 1e-4,
@@ -544,8 +545,11 @@ class Simulator(nn.Module):
         is the fused op alone (:meth:`fuses_stress`), with no plastic state, projection, F reset or per-step check
         (:meth:`check_flags` is None) and no torch.func transform or torch.compile tracing. The rollout then cuts
         stretches at control steps, kept and recorded steps and checkpoints, and runs step by step with ``on_step``.
-        The same bits as step by step; it saves the per-step cost of the Python call, the dispatcher and autograd
-        (~20 us a step: README, Speed). :attr:`batch_steps` = False turns it off."""
+        The same bits as step by step, except the gradients w.r.t. parameters every step reads (E, nu, masses) in a
+        rollout of several stretches: autograd then adds each stretch's sum where it added each step's term, so they
+        agree to rounding. It saves the per-step cost of the Python call, the dispatcher and autograd (20-30 us of
+        forward and 45-65 us of forward+backward a step on the README's machine: Speed). :attr:`batch_steps` = False
+        turns it off."""
         return (self.batch_steps and self.fuses_stress(body) and not state.plastic and not body.project_groups
                 and not body.reset_groups and not self._check_names(body)
                 and torch._C._functorch.maybe_current_level() is None and not torch.compiler.is_compiling())
