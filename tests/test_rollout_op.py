@@ -137,7 +137,6 @@ def test_stretches_end_where_something_happens_between_steps():
         (dict(checkpoint_every=4), 0),  # checkpointed segments: step by step inside them
         (dict(on_step=lambda t, s: None), 0),
     ]
-    single = None
     for kw, n_ops in cases:
         with CountingOps() as counts:
             out, loss, grads = loss_and_grads(sim, p, 12, controls_at=(0,), **kw)
