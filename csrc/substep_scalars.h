@@ -19,7 +19,9 @@
 
 namespace mpmtorch {
 
-// The schema's grid, grid-update and clamp groups, in schema order: every substep op's schema ends with them.
+// The schema's grid, grid-update and clamp groups, in schema order: every substep op's schema ends with them. An
+// owning copy, for what outlives the op call (an autograd node's saved data); the kernels' glue reads the same 12
+// arguments as views and checks them (SubstepArgs, csrc/glue/substep_ops.h), which stays free of autograd headers.
 struct SubstepScalars {
   std::vector<double> origin;
   double dx;

@@ -373,15 +373,9 @@ def substep_with(x, v, C, F, stress, mass, vol, params: SubstepParams, *, backen
     return reference.substep(x, v, C, F, stress, mass, vol, *params.args())
 
 
-def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
-                    mass_threshold, wall_kind, wall_band, clamp, tiles: int = 1, *, backend: str = "compiled"):
-    """:func:`substep` with the built-in materials' Kirchhoff stress of F (:func:`kirchhoff_stress`'s, from mu, lam
-    and the int32 material ids [N]) in place of a stress tensor: ``substep(x, v, C, F, kirchhoff_stress(F, mu, lam,
-    material), mass, vol, ...)`` as one op. The compiled CPU kernel evaluates the stress inside P2G and its VJP inside
-    the P2G VJP, so a step is one op and one autograd node and its backward saves no stress (x, v, C, F only). The
-    same numbers as the two ops (to the bit on the CPU). Differentiable in x, v, C, F, mu, lam, mass and vol.
-    """
-    op = "mpmtorch.substep_elastic"
+def _checked_elastic_args(op, backend, x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity,
+                          drag, mass_threshold, wall_kind, wall_band, clamp, tiles) -> SubstepParams:
+    """The argument checks of substep_elastic and rollout_elastic (the same inputs); their scalars as SubstepParams."""
     _check_backend(op, backend)
     n, D = _check_positions(op, x)
     grid = GridSpec.checked(op, origin, dx, res, order, D)
@@ -391,6 +385,20 @@ def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, o
                            ("vol", vol, (n,))):
         _check_tensor(op, name, t, shape, x)
     _check_materials(op, F, mu, lam, material)
+    return params
+
+
+def substep_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, order, dt, gravity, drag,
+                    mass_threshold, wall_kind, wall_band, clamp, tiles: int = 1, *, backend: str = "compiled"):
+    """:func:`substep` with the built-in materials' Kirchhoff stress of F (:func:`kirchhoff_stress`'s, from mu, lam
+    and the int32 material ids [N]) in place of a stress tensor: ``substep(x, v, C, F, kirchhoff_stress(F, mu, lam,
+    material), mass, vol, ...)`` as one op. The compiled CPU kernel evaluates the stress inside P2G and its VJP inside
+    the P2G VJP, so a step is one op and one autograd node and its backward saves no stress (x, v, C, F only). The
+    same numbers as the two ops (to the bit on the CPU). Differentiable in x, v, C, F, mu, lam, mass and vol.
+    """
+    params = _checked_elastic_args("mpmtorch.substep_elastic", backend, x, v, C, F, mu, lam, material, mass, vol,
+                                   origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band,
+                                   clamp, tiles)
     return substep_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params, backend=backend)
 
 
@@ -413,23 +421,18 @@ def rollout_elastic(x, v, C, F, mu, lam, material, mass, vol, origin, dx, res, o
     in x, v, C, F, mu, lam, mass and vol. :class:`mpmtorch.Simulator` uses it for the stretches of a rollout where
     nothing in Python acts between steps.
     """
-    op = "mpmtorch.rollout_elastic"
-    _check_backend(op, backend)
-    n, D = _check_positions(op, x)
-    grid = GridSpec.checked(op, origin, dx, res, order, D)
-    params = SubstepParams(grid, GridUpdate.checked(op, dt, gravity, drag, mass_threshold, wall_kind, wall_band, D),
-                           bool(clamp), check_tiles(op, tiles, grid.res, grid.order))
-    for name, t, shape in (("v", v, (n, D)), ("C", C, (n, D, D)), ("F", F, (n, D, D)), ("mass", mass, (n,)),
-                           ("vol", vol, (n,))):
-        _check_tensor(op, name, t, shape, x)
-    _check_materials(op, F, mu, lam, material)
+    params = _checked_elastic_args("mpmtorch.rollout_elastic", backend, x, v, C, F, mu, lam, material, mass, vol,
+                                   origin, dx, res, order, dt, gravity, drag, mass_threshold, wall_kind, wall_band,
+                                   clamp, tiles)
     return rollout_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params, steps, backend=backend)
 
 
 def rollout_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params: SubstepParams, steps: int, *,
-                         backend: str = "compiled"):
+                         backend: str = "compiled", typed_errors: bool = True):
     """:func:`rollout_elastic` with its scalars as one checked :class:`SubstepParams` (see :func:`substep_with`).
-    Under a torch.func transform the steps run one by one (the multi-step op has no transform rules)."""
+    Under a torch.func transform the steps run one by one (the multi-step op has no transform rules).
+    ``typed_errors`` False: a failing step raises the op's ValueError (which names the step) instead of replaying
+    the steps to raise that step's typed error, for a caller that replays them itself (the simulator)."""
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"mpmtorch.rollout_elastic: steps must be an int >= 0, got {steps!r}")
     if backend != "compiled" or torch._C._functorch.maybe_current_level() is not None:
@@ -442,6 +445,8 @@ def rollout_elastic_with(x, v, C, F, mu, lam, material, mass, vol, params: Subst
     try:
         return op(x, v, C, F, mu, lam, material, mass, vol, *params.args(), steps)
     except ValueError as exc:
+        if not typed_errors:
+            raise
         # The op names the step; its error is the step's op's: replay the steps one by one (the same bits) to raise
         # that step's typed error, with the step noted.
         xs, vs, Cs, Fs = (t.detach() for t in (x, v, C, F))

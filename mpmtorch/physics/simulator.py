@@ -560,8 +560,8 @@ class Simulator(nn.Module):
         try:
             x, v, C, F = rollout_elastic_with(acted.x, acted.v, acted.C, acted.F, acted_body.mu, acted_body.lam,
                                               acted_body.kernel_material, acted_body.mass, acted_body.vol,
-                                              self._substep_params(acted_body), t1 - t0)
-        except OpError:
+                                              self._substep_params(acted_body), t1 - t0, typed_errors=False)
+        except ValueError:
             # Step by step from the stretch's start (the same bits): raises the error of the step that fails, with
             # its step number and input state, as a rollout without stretches does.
             with torch.no_grad():
