@@ -29,12 +29,13 @@ constexpr int64_t kNodeGrain = 1024;
 // ones are allocated per call and freed, so a large 3D grid is not held after the simulation.
 constexpr size_t kKeptScratchBytes = size_t(32) << 20;
 
-// Per-call scratch memory for the grids, reused between calls on the same thread. Its contents are unspecified: the
-// kernels zero and write only the rows the particles' stencils touch (RowRange), which are the only ones they read.
+// Per-call scratch memory (the grids, the stencils), reused between calls on the same thread. Its contents are
+// unspecified: the kernels zero and write only the grid rows the particles' stencils touch (RowRange), which are the
+// only ones they read, and write each particle's stencil before reading it.
 template <typename T>
-class GridScratch {
+class Scratch {
  public:
-  explicit GridScratch(size_t count) {
+  explicit Scratch(size_t count) {
     std::vector<T>& kept = kept_buffer();
     if (count * sizeof(T) <= kKeptScratchBytes) {
       if (kept.size() < count) kept.resize(count);
@@ -79,7 +80,8 @@ struct StressSource {
   T* keep = nullptr;
   std::atomic<int64_t>* first_undefined = nullptr;  // the first particle whose built-in stress is undefined
 
-  Mat<T, D> at(int64_t p) const {
+  // Always inlined (MPM_HOST_DEVICE): called out of line, the P2G loop spilled and reloaded its stencil around it.
+  MPM_HOST_DEVICE Mat<T, D> at(int64_t p) const {
     if (elastic == nullptr) return Mat<T, D>::load(tau + p * D * D);
     Mat<T, D> t = Mat<T, D>::zero();
     const int32_t id = elastic->material[p];
@@ -101,17 +103,19 @@ struct StressSource {
 };
 
 // P2G and grid update into scratch grids; shared by the forward and the backward (which recomputes them). Only the
-// nodes in `nodes` (the rows the stencils touch) are zeroed and updated.
+// nodes in `nodes` (the rows the stencils touch) are zeroed and updated. `keep_stencils`, where given, receives each
+// particle's stencil, for later passes over the same positions to read instead of building it again.
 template <typename T, int D, int Order>
 void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress, const GridSpec<T, D>& g,
                 const GridUpdateParams<T, D>& gp, const StripSchedule& schedule, const NodeRange& nodes, T dt,
-                T* grid_mass, T* grid_mom, T* grid_v) {
+                T* grid_mass, T* grid_mom, T* grid_v, Stencil<T, D, Order>* keep_stencils) {
   zero_nodes(grid_mass, nodes, 1);
   zero_nodes(grid_mom, nodes, D);
   const T dinv = inertia_inv<T, D, Order>(g);
   schedule.for_each([&](int64_t p) {
-    Stencil<T, D, Order> st;
+    Stencil<T, D, Order> st;  // a local: the grid stores below cannot alias it
     st.build(Vec<T, D>::load(s.x + p * D), g);
+    if (keep_stencils != nullptr) keep_stencils[p] = st;
     const Mat<T, D> A =
         affine_momentum(s.m[p], s.vol[p], Mat<T, D>::load(s.C + p * D * D), stress.at(p), dt, dinv);
     p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
@@ -135,13 +139,15 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
-  const GridScratch<T> scratch(size_t(nodes) * (1 + 2 * D));
+  const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D));
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
   std::atomic<int64_t> first_undefined{s.n};
   const StressSource<T, D> stress{s.tau, elastic, F, nullptr, &first_undefined};
-  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  // The G2P pass below builds each stencil again: keeping them from P2G measured no fewer instructions in the forward
+  // (storing and reloading a stencil costs about what building it does); the backward's two later passes gain.
+  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, nullptr);
   st = stress.status(s.n);
   if (!st.ok()) return st;
 
@@ -186,14 +192,16 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
   const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;
-  const GridScratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
+  const Scratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
   T* const stress_kept = elastic != nullptr ? grid_mass + size_t(nodes) * (2 + 4 * D) : nullptr;
   std::atomic<int64_t> first_undefined{s.n};
   const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined};
-  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v);
+  // The stencils from the recomputed P2G serve the two passes after it (6-8% fewer instructions in a 2D backward).
+  const Scratch<Stencil<T, D, Order>> stencils(size_t(s.n));
+  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, stencils.data());
   st = stress.status(s.n);
   if (!st.ok()) return st;
 
@@ -205,9 +213,8 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   T* const grad_grid_v = grid_v + nodes * D;
   zero_nodes(grad_grid_v, active, D);
   schedule.for_each([&](int64_t p) {
-    Stencil<T, D, Order> st;
+    const Stencil<T, D, Order>& st = stencils.data()[p];
     const Vec<T, D> xp = Vec<T, D>::load(s.x + p * D);
-    st.build(xp, g);
     const Vec<T, D> vp = Vec<T, D>::load(v_new + p * D);
     const Mat<T, D> Cp = Mat<T, D>::load(C_new + p * D * D);
     bool inside[D];
@@ -237,8 +244,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   });
   at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
-      Stencil<T, D, Order> st;
-      st.build(Vec<T, D>::load(s.x + p * D), g);
+      const Stencil<T, D, Order>& st = stencils.data()[p];
       const Mat<T, D> Cp = Mat<T, D>::load(s.C + p * D * D);
       const Mat<T, D> taup = Mat<T, D>::load((elastic != nullptr ? stress_kept : s.tau) + p * D * D);
       const Mat<T, D> A = affine_momentum(s.m[p], s.vol[p], Cp, taup, dt, dinv);

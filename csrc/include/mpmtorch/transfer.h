@@ -29,6 +29,17 @@ MPM_HOST_DEVICE Mat<T, D> affine_momentum(T m, T vol, const Mat<T, D>& C, const 
   return A;
 }
 
+// b + M dpos, summed axis by axis in the stencil's loop order: ((b + M e_0 dpos_0) + M e_1 dpos_1) + ... The partial sum
+// over the outer axes is the same for every node of a stencil row, so once the stencil loop is unrolled the compiler
+// computes it once per row (matvec(M, dpos) + b, which starts each node from zero, cannot be shared).
+template <typename T, int D>
+MPM_HOST_DEVICE Vec<T, D> affine_at(const Vec<T, D>& b, const Mat<T, D>& M, const Vec<T, D>& dpos) {
+  Vec<T, D> r = b;
+  for (int k = 0; k < D; ++k)
+    for (int a = 0; a < D; ++a) r[a] += M.m[a][k] * dpos[k];
+  return r;
+}
+
 // Scatter one particle's mass and momentum. grid_mass: [nodes], grid_momentum: [nodes, D].
 template <typename T, int D, int Order, typename Add>
 MPM_HOST_DEVICE void p2g_particle(const Stencil<T, D, Order>& s, const GridSpec<T, D>& g, T m, const Vec<T, D>& v,
@@ -37,8 +48,8 @@ MPM_HOST_DEVICE void p2g_particle(const Stencil<T, D, Order>& s, const GridSpec<
   for (int a = 0; a < D; ++a) mv[a] = m * v[a];
   s.for_each_node(g, [&](int64_t node, T w, const Vec<T, D>& dpos) {
     add(grid_mass + node, w * m);
-    const Vec<T, D> Ad = matvec(A, dpos);
-    for (int a = 0; a < D; ++a) add(grid_momentum + node * D + a, w * (mv[a] + Ad[a]));
+    const Vec<T, D> momentum = affine_at(mv, A, dpos);  // m v + A dpos
+    for (int a = 0; a < D; ++a) add(grid_momentum + node * D + a, w * momentum[a]);
   });
 }
 
@@ -62,15 +73,14 @@ MPM_HOST_DEVICE void p2g_particle_vjp(const Stencil<T, D, Order>& s, const GridS
   grad_A = Mat<T, D>::zero();
   grad_m = T(0);
   Vec<T, D> sum_wgp = Vec<T, D>::zero();  // sum_i w gP_i
+  Vec<T, D> mv;
+  for (int a = 0; a < D; ++a) mv[a] = m * v[a];
   s.template for_each_node<true>(g, [&](int64_t node, T w, const Vec<T, D>& gw, const Vec<T, D>& dpos) {
     const T gm = grad_grid_mass[node];
     Vec<T, D> gp = Vec<T, D>::load(grad_grid_momentum + node * D);
-    const Vec<T, D> Ad = matvec(A, dpos);
-    T gp_dot_contrib = T(0), gp_dot_v = T(0);
-    for (int a = 0; a < D; ++a) {
-      gp_dot_contrib += gp[a] * (m * v[a] + Ad[a]);
-      gp_dot_v += gp[a] * v[a];
-    }
+    const Vec<T, D> momentum = affine_at(mv, A, dpos);  // m v + A dpos, as p2g_particle scattered it
+    T gp_dot_contrib = T(0);
+    for (int a = 0; a < D; ++a) gp_dot_contrib += gp[a] * momentum[a];
     // d/dx through the weight.
     const T through_w = gm * m + gp_dot_contrib;
     for (int a = 0; a < D; ++a) grad_x[a] += gw[a] * through_w;
@@ -78,8 +88,10 @@ MPM_HOST_DEVICE void p2g_particle_vjp(const Stencil<T, D, Order>& s, const GridS
       sum_wgp[a] += w * gp[a];
       for (int b = 0; b < D; ++b) grad_A.m[a][b] += w * gp[a] * dpos[b];
     }
-    grad_m += w * (gm + gp_dot_v);
+    grad_m += w * gm;
   });
+  // dL/dm through m v: sum_i w gP_i . v, summed as v . sum_i w gP_i (one dot product, not one per node).
+  for (int a = 0; a < D; ++a) grad_m += v[a] * sum_wgp[a];
   // d/dx through dpos = x_i - x_p: -A^T sum_i w gP_i.
   const Vec<T, D> At = matvec_t(A, sum_wgp);
   for (int a = 0; a < D; ++a) {
@@ -119,25 +131,37 @@ MPM_HOST_DEVICE void g2p_particle(const Stencil<T, D, Order>& s, const GridSpec<
 }
 
 // VJP of g2p_particle. Scatters dL/dv_i += w (gv + D^-1 gC dpos) through `add` and returns this particle's dL/dx:
-// sum_i grad(w) (gv . v_i + D^-1 v_i^T gC dpos)  -  D^-1 sum_i w gC^T v_i.
+// sum_i grad(w) (gv . v_i + D^-1 v_i^T gC dpos)  -  D^-1 gC^T sum_i w v_i.
+// (The second term is linear in v_i: summing w v_i over the stencil first and applying gC^T once took a matrix-vector
+// product out of the node loop, 9-27 per particle.)
 template <typename T, int D, int Order, typename Add>
 MPM_HOST_DEVICE void g2p_particle_vjp(const Stencil<T, D, Order>& s, const GridSpec<T, D>& g, T dinv,
                                       const T* grid_v, const Vec<T, D>& grad_v, const Mat<T, D>& grad_C,
                                       T* grad_grid_v, Vec<T, D>& grad_x, bool want_grid, bool want_x, Add add) {
   grad_x = Vec<T, D>::zero();
+  Vec<T, D> sum_wv = Vec<T, D>::zero();
+  Mat<T, D> grad_C_dinv;  // D^-1 gC
+  for (int a = 0; a < D; ++a)
+    for (int b = 0; b < D; ++b) grad_C_dinv.m[a][b] = dinv * grad_C.m[a][b];
   s.template for_each_node<true>(g, [&](int64_t node, T w, const Vec<T, D>& gw, const Vec<T, D>& dpos) {
-    const Vec<T, D> gCd = matvec(grad_C, dpos);
+    const Vec<T, D> h = affine_at(grad_v, grad_C_dinv, dpos);  // dL/dv_i per unit weight: gv + D^-1 gC dpos
     if (want_grid) {
-      for (int a = 0; a < D; ++a) add(grad_grid_v + node * D + a, w * (grad_v[a] + dinv * gCd[a]));
+      for (int a = 0; a < D; ++a) add(grad_grid_v + node * D + a, w * h[a]);
     }
     if (want_x) {
       const Vec<T, D> vi = Vec<T, D>::load(grid_v + node * D);
       T through_w = T(0);
-      for (int a = 0; a < D; ++a) through_w += vi[a] * (grad_v[a] + dinv * gCd[a]);
-      const Vec<T, D> gCtv = matvec_t(grad_C, vi);
-      for (int a = 0; a < D; ++a) grad_x[a] += gw[a] * through_w - w * dinv * gCtv[a];
+      for (int a = 0; a < D; ++a) through_w += vi[a] * h[a];
+      for (int a = 0; a < D; ++a) {
+        grad_x[a] += gw[a] * through_w;
+        sum_wv[a] += w * vi[a];
+      }
     }
   });
+  if (want_x) {
+    const Vec<T, D> gCtv = matvec_t(grad_C_dinv, sum_wv);
+    for (int a = 0; a < D; ++a) grad_x[a] -= gCtv[a];
+  }
 }
 
 }  // namespace mpmtorch
