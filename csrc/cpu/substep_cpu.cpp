@@ -25,6 +25,9 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
+// Zeroing is split between threads only in chunks of this many values: a parallel region costs microseconds, and
+// zeroing the rows a 64² disk touches (~1,400 nodes) takes well under one.
+constexpr int64_t kZeroGrainValues = int64_t(1) << 16;
 // Scratch grids up to this size are kept per thread between calls (no allocation or page faults per step); larger
 // ones are allocated per call and freed, so a large 3D grid is not held after the simulation.
 constexpr size_t kKeptScratchBytes = size_t(32) << 20;
@@ -64,7 +67,8 @@ struct NodeRange {
 
 template <typename T>
 void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
-  at::parallel_for(r.begin, r.end, kNodeGrain, [&](int64_t begin, int64_t end) {
+  const int64_t grain = std::max<int64_t>(1, kZeroGrainValues / per_node);
+  at::parallel_for(r.begin, r.end, grain, [&](int64_t begin, int64_t end) {
     std::fill(a + begin * per_node, a + end * per_node, T(0));
   });
 }
