@@ -324,3 +324,32 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+ELASTIC_GRAD_NAMES = ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
+
+
+def check_elastic_op_against_twin(op, twin, tensors: dict, tail: tuple) -> None:
+    """float64 gradcheck of a built-in-stress op (substep_elastic, rollout_elastic) w.r.t. its state and material
+    inputs, then its outputs and its gradients for a random cotangent against its pure-torch twin. `tensors`: the op's
+    tensor arguments by name, in order; `tail`: the scalar arguments after them."""
+    leaves = [tensors[k].detach().clone().requires_grad_(True) for k in ELASTIC_GRAD_NAMES]
+
+    def args(ts):
+        kw = dict(zip(ELASTIC_GRAD_NAMES, ts))
+        return (*(kw.get(k, tensors[k]) for k in tensors), *tail)
+
+    # mass and vol (~1e-4) enter through factors near 1, so the finite-difference step is relative to their size.
+    def scaled(*ts):
+        return op(*args((*ts[:6], tensors["mass"] * ts[6], tensors["vol"] * ts[7])))
+
+    ones = [torch.ones_like(tensors[k]).requires_grad_(True) for k in ("mass", "vol")]
+    assert torch.autograd.gradcheck(scaled, (*leaves[:6], *ones), eps=1e-6, atol=1e-6, rtol=1e-5)
+    out_c, out_r = op(*args(leaves)), twin(*args(leaves))
+    for a, b in zip(out_c, out_r):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+    cot = [torch.randn_like(o) for o in out_c]
+    g_c = torch.autograd.grad(out_c, leaves, cot)
+    g_r = torch.autograd.grad(out_r, leaves, cot)
+    for name, a, b in zip(ELASTIC_GRAD_NAMES, g_c, g_r):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)

@@ -17,6 +17,8 @@ from mpmtorch.ops import reference
 from mpmtorch.ops.errors import InvalidMaterialError, UndefinedStressError
 from mpmtorch.ops.params import SubstepParams
 
+from conftest import check_elastic_op_against_twin
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 F64 = torch.float64
@@ -125,29 +127,7 @@ def _op_args(dim: int, n: int = 40, seed: int = 2):
 
 def test_gradcheck_substep_elastic_3d():
     tensors, tail = _op_args(3, n=24)
-    names = ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
-    leaves = [tensors[k].detach().clone().requires_grad_(True) for k in names]
-
-    def f(*ts):
-        kw = dict(zip(names, ts))
-        return torch.ops.mpmtorch.substep_elastic(*(kw.get(k, tensors[k]) for k in tensors), *tail)
-
-    # mass and vol (~1e-4) enter through factors near 1, so the finite-difference step is relative to their size.
-    def scaled(*ts):
-        return f(*ts[:6], tensors["mass"] * ts[6], tensors["vol"] * ts[7])
-
-    ones = [torch.ones_like(tensors[k]).requires_grad_(True) for k in ("mass", "vol")]
-    assert torch.autograd.gradcheck(scaled, (*leaves[:6], *ones), eps=1e-6, atol=1e-6, rtol=1e-5)
-    # ... and against the reference composition of the stress and the substep.
-    out_c = f(*leaves)
-    out_r = reference.substep_elastic(*(dict(zip(names, leaves)).get(k, tensors[k]) for k in tensors), *tail)
-    for a, b in zip(out_c, out_r):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
-    cot = [torch.randn_like(o) for o in out_c]
-    g_c = torch.autograd.grad(out_c, leaves, cot)
-    g_r = torch.autograd.grad(out_r, leaves, cot)
-    for name, a, b in zip(names, g_c, g_r):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    check_elastic_op_against_twin(torch.ops.mpmtorch.substep_elastic, reference.substep_elastic, tensors, tail)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
