@@ -25,8 +25,8 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
-// Zeroing is split between threads only in chunks of this many values: a parallel region costs microseconds, and
-// zeroing the rows a 64² disk touches (~1,400 nodes) takes well under one.
+// Zeroing is split between threads only in chunks of this many values: a parallel region costs microseconds, more than
+// one memset of the rows a 64² disk touches (~1,400 nodes: 16 KB of mass and momentum).
 constexpr int64_t kZeroGrainValues = int64_t(1) << 16;
 // Scratch grids up to this size are kept per thread between calls (no allocation or page faults per step); larger
 // ones are allocated per call and freed, so a large 3D grid is not held after the simulation.
@@ -149,8 +149,8 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   T* const grid_v = grid_mom + nodes * D;
   std::atomic<int64_t> first_undefined{s.n};
   const StressSource<T, D> stress{s.tau, elastic, F, nullptr, &first_undefined};
-  // The G2P pass below builds each stencil again: keeping them from P2G measured no fewer instructions in the forward
-  // (storing and reloading a stencil costs about what building it does); the backward's two later passes gain.
+  // The G2P pass below builds each stencil again: keeping them from P2G measured more instructions in the forward
+  // (storing and reloading a stencil costs more than building it once more); the backward's two later passes gain.
   build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, nullptr);
   st = stress.status(s.n);
   if (!st.ok()) return st;
