@@ -136,8 +136,10 @@ def _cpu_kernel_extension(level: str, include_dirs: list):
     """mpmtorch._cpu_<level>: the CPU kernels and their registration, for one instruction-set level. It has no module
     init function (it is loaded with torch.ops.load_library, not imported) and takes thread_status() from _C."""
     # FMA contraction is worth 9-14% per step at the avx2 level (measured: README, CPU kernel levels); without it the
-    # levels compute the same operations in the same order and give the same bits.
-    identical = ["-ffp-contract=off"] if os.environ.get("MPMTORCH_IDENTICAL_LEVELS") == "1" else []
+    # levels compute the same operations in the same order and give the same bits. The SIMD lanes of the avx2 level
+    # (csrc/cpu/lanes.h) are left out then too, so that promise does not rest on their operation order.
+    identical = (["-ffp-contract=off", "-DMPMTORCH_IDENTICAL_LEVELS"]
+                 if os.environ.get("MPMTORCH_IDENTICAL_LEVELS") == "1" else [])
     return CppExtension(
         f"mpmtorch._cpu_{level}",
         _level_sources(level),

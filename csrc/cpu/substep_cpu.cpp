@@ -13,6 +13,7 @@
 
 #include "../glue/substep_ops.h"
 #include "../kernel_args.h"
+#include "g2p_lanes.h"
 #include "mpmtorch/advect.h"
 #include "mpmtorch/grid_update.h"
 #include "mpmtorch/material.h"
@@ -158,23 +159,34 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   const T dinv = inertia_inv<T, D, Order>(g);
   const ClampBox<T, D, Order> box(g);
   std::atomic<int64_t> first_bad{s.n};
-  at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
-    for (int64_t p = begin; p < end; ++p) {
-      Stencil<T, D, Order> st;
-      st.build(Vec<T, D>::load(s.x + p * D), g);
-      Vec<T, D> vp;
-      Mat<T, D> Cp;
-      g2p_particle(st, g, dinv, grid_v, vp, Cp);
-      bool inside[D];
-      const Vec<T, D> xp = advect_position(Vec<T, D>::load(s.x + p * D), vp, dt, clamp, box, inside);
-      const Mat<T, D> Fp = update_deformation(Mat<T, D>::load(F + p * D * D), Cp, dt);
-      if (!(all_finite(vp) && all_finite(Cp) && all_finite(Fp))) record_first(first_bad, p);
-      xp.store(x_new + p * D);
-      vp.store(v_new + p * D);
-      Cp.store(C_new + p * D * D);
-      Fp.store(F_new + p * D * D);
-    }
-  });
+#if defined(MPMTORCH_CPU_LANES)
+  if (lanes_fit<T, D>(s.n, nodes)) {
+    constexpr int64_t N = Lanes<T>::N;
+    const G2PLaneArgs<T, D> lanes{s.n, s.x, F, grid_v, x_new, v_new, C_new, F_new};
+    at::parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) g2p_advect_block<T, D, Order>(b, lanes, g, dinv, dt, clamp, box, first_bad);
+    });
+  } else  // NOLINT(readability/braces): the scalar loop below is the other branch
+#endif
+  {
+    at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
+      for (int64_t p = begin; p < end; ++p) {
+        Stencil<T, D, Order> st;
+        st.build(Vec<T, D>::load(s.x + p * D), g);
+        Vec<T, D> vp;
+        Mat<T, D> Cp;
+        g2p_particle(st, g, dinv, grid_v, vp, Cp);
+        bool inside[D];
+        const Vec<T, D> xp = advect_position(Vec<T, D>::load(s.x + p * D), vp, dt, clamp, box, inside);
+        const Mat<T, D> Fp = update_deformation(Mat<T, D>::load(F + p * D * D), Cp, dt);
+        if (!(all_finite(vp) && all_finite(Cp) && all_finite(Fp))) record_first(first_bad, p);
+        xp.store(x_new + p * D);
+        vp.store(v_new + p * D);
+        Cp.store(C_new + p * D * D);
+        Fp.store(F_new + p * D * D);
+      }
+    });
+  }
   const int64_t bad = first_bad.load();
   return bad < s.n ? Status::at(StatusKind::kNonFiniteOutput, StatusArg::kNone, bad) : Status{};
 }

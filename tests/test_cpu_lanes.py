@@ -1,0 +1,83 @@
+"""The CPU forward's SIMD pass (csrc/cpu/g2p_lanes.h: G2P, advection and F update for blocks of 8 float32 or 4 float64
+particles in AVX2 lanes; the scalar loop at the baseline level). Particle counts that leave the last block part-filled,
+2D and 3D, both spline orders, clamped moves and tiled grids, against the pure-torch twin; and its non-finite report
+names the particle, whichever lane it sits in."""
+import math
+
+import pytest
+import torch
+
+import mpmtorch
+from mpmtorch.ops import errors
+from mpmtorch.ops.stencil import margins
+
+from conftest import REL_TOL, assert_close
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+DT = 1e-3
+
+
+def _scene(n: int, dim: int, order: int, dtype: torch.dtype, seed: int, res: int = 10, tiles: int = 1):
+    """n random particles inside a res^dim grid (res * tiles nodes along axis 0), velocities large enough that the
+    clamp acts on some of them within one step."""
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = margins(order)
+    dx = 1.0 / 16.0
+    res_all = [res * tiles] + [res] * (dim - 1)
+    xi = lo + 1e-3 + torch.rand(n, dim, generator=gen, dtype=torch.float64) * (res - hi - lo - 2e-3)
+    xi[:, 0] += res * torch.randint(0, tiles, (n,), generator=gen).double()
+    x = (0.25 + xi * dx).to(dtype)
+    f = dict(dtype=dtype)
+    tensors = dict(
+        x=x, v=(torch.randn(n, dim, generator=gen, dtype=torch.float64) * 40.0).to(dtype),
+        C=(torch.randn(n, dim, dim, generator=gen, dtype=torch.float64) * 3.0).to(dtype),
+        F=(torch.eye(dim, dtype=torch.float64) + 0.1 * torch.randn(n, dim, dim, generator=gen, dtype=torch.float64)).to(dtype),
+        stress=(torch.randn(n, dim, dim, generator=gen, dtype=torch.float64) * 10.0).to(dtype),
+        mass=torch.rand(n, generator=gen, dtype=torch.float64).to(dtype) + 0.5,
+        vol=torch.full((n,), dx ** dim / 4, **f))
+    kw = dict(origin=[0.25] * dim, dx=dx, res=res_all, order=order, dt=DT, gravity=[0.0, -9.8, 0.0][:dim], drag=0.0,
+              mass_threshold=1e-9, wall_kind=[2] * (2 * dim), wall_band=[2] * (2 * dim), clamp=True, tiles=tiles)
+    return tensors, kw
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("order", [2, 3], ids=["quadratic", "cubic"])
+@pytest.mark.parametrize("dim", [2, 3], ids=["2d", "3d"])
+@pytest.mark.parametrize("n", [1, 3, 5, 11, 19])
+def test_part_filled_blocks_match_the_twin(n, dim, order, dtype):
+    tensors, kw = _scene(n, dim, order, dtype, seed=n + 10 * dim + order)
+    got = mpmtorch.substep(*tensors.values(), **kw)
+    want = mpmtorch.substep(*tensors.values(), **kw, backend="reference")
+    for name, a, b in zip(("x_new", "v_new", "C_new", "F_new"), got, want):
+        assert_close(a, b, tol=4 * REL_TOL[dtype], what=f"{name} n={n}")
+    # Lanes past n repeat the last particle and are not written: outputs hold exactly n rows, each finite.
+    assert all(o.shape[0] == n and bool(torch.isfinite(o).all()) for o in got)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+def test_clamped_and_tiled_moves_match_the_twin(dtype):
+    tensors, kw = _scene(37, 2, 2, dtype, seed=5, tiles=3)
+    tensors["v"] = tensors["v"] * 5.0  # ~3 cells in one step: most particles hit their own tile's clamp box
+    got = mpmtorch.substep(*tensors.values(), **kw)
+    want = mpmtorch.substep(*tensors.values(), **kw, backend="reference")
+    moved = (tensors["x"] + DT * got[1]).to(torch.float64)
+    assert bool((moved - got[0].double()).abs().max() > 1e-3), "no particle was clamped"
+    for name, a, b in zip(("x_new", "v_new", "C_new", "F_new"), got, want):
+        assert_close(a, b, tol=4 * REL_TOL[dtype], what=name)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("lost", [0, 6, 17])
+def test_a_non_finite_result_names_its_particle_in_any_lane(lost, dtype):
+    """Particle `lost` sits alone, far from the others, with an infinite C: only its own v', C', F' become
+    non-finite, and the error names it (lanes 0, 6 and 1 of their blocks; 17 is in the part-filled last block)."""
+    tensors, kw = _scene(19, 2, 2, dtype, seed=3, res=24)
+    x = tensors["x"].double()
+    x[:, 0] = 0.25 + (2.0 + torch.rand(19, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 4.0) / 16
+    x[lost] = torch.tensor([0.25 + 18.0 / 16, 0.25 + 12.0 / 16], dtype=torch.float64)
+    tensors["x"] = x.to(dtype)
+    tensors["C"][lost] = math.inf
+    with pytest.raises(errors.NonFiniteOutputError) as info:
+        mpmtorch.substep(*tensors.values(), **kw)
+    assert info.value.index == lost
