@@ -1,4 +1,4 @@
-"""The CPU forward's SIMD pass (csrc/cpu/g2p_lanes.h: G2P, advection and F update for blocks of 8 float32 or 4 float64
+"""The CPU forward's SIMD pass (csrc/cpu/transfer_lanes.h: G2P, advection and F update for blocks of 8 float32 or 4 float64
 particles in AVX2 lanes; the scalar loop at the baseline level). Particle counts that leave the last block part-filled,
 2D and 3D, both spline orders, clamped moves and tiled grids, against the pure-torch twin; and its non-finite report
 names the particle, whichever lane it sits in."""
@@ -81,3 +81,40 @@ def test_a_non_finite_result_names_its_particle_in_any_lane(lost, dtype):
     with pytest.raises(errors.NonFiniteOutputError) as info:
         mpmtorch.substep(*tensors.values(), **kw)
     assert info.value.index == lost
+
+
+def _grads(fn, tensors: dict, names: tuple, kw: dict, seed: int) -> dict:
+    leaves = {k: (t.clone().requires_grad_(True) if k in names else t) for k, t in tensors.items()}
+    out = fn(*leaves.values(), **kw)
+    gen = torch.Generator().manual_seed(seed)
+    loss = sum((o * torch.randn(o.shape, generator=gen, dtype=o.dtype)).sum() for o in out)
+    return dict(zip(names, torch.autograd.grad(loss, [leaves[k] for k in names])))
+
+
+@pytest.mark.parametrize("elastic", [False, True], ids=["stress", "elastic"])
+@pytest.mark.parametrize("order", [2, 3], ids=["quadratic", "cubic"])
+@pytest.mark.parametrize("dim", [2, 3], ids=["2d", "3d"])
+@pytest.mark.parametrize("n", [1, 5, 19])
+def test_part_filled_blocks_backward_matches_the_twin(n, dim, order, elastic):
+    """The backward's recomputed P2G and its P2G VJP pass run in lanes too: float64 gradients of every input against
+    autograd through the twin."""
+    tensors, kw = _scene(n, dim, order, torch.float64, seed=n + 7 * dim + order)
+    if elastic:
+        stress = tensors.pop("stress")
+        mass, vol = tensors.pop("mass"), tensors.pop("vol")
+        gen = torch.Generator().manual_seed(n)
+        tensors.update(mu=torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10,
+                       lam=torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10,
+                       material=torch.randint(0, 3, (n,), generator=gen, dtype=torch.int32), mass=mass, vol=vol)
+        del stress
+        fn, names = mpmtorch.substep_elastic, ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
+    else:
+        fn, names = mpmtorch.substep, ("x", "v", "C", "F", "stress", "mass", "vol")
+    got = _grads(fn, tensors, names, kw, seed=n)
+    want = _grads(lambda *a, **k: fn(*a, **k, backend="reference"), tensors, names, kw, seed=n)
+    # dL/dm sums terms far larger than itself (its error is ~1e-9 of its size at every level, baseline included), so
+    # every gradient is held to 1e-11 of the largest one.
+    scale = max(float(g.abs().max()) for g in want.values())
+    for name in names:
+        err = float((got[name] - want[name]).abs().max())
+        assert err <= 1e-11 * scale, f"grad_{name} n={n}: max abs error {err:.2e}, largest gradient {scale:.2e}"

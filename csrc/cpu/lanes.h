@@ -32,6 +32,7 @@ struct LaneRegs<float> {
   static Value floor(Value a) { return _mm256_floor_ps(a); }
   static Value gather(const float* base, Index i) { return _mm256_i32gather_ps(base, (__m256i)i, 4); }
   static int bits(Mask m) { return _mm256_movemask_ps((__m256)m); }
+  static Value load(const float* p) { return _mm256_loadu_ps(p); }
   static void store(float* p, Value a) { _mm256_storeu_ps(p, a); }
 };
 template <>
@@ -44,6 +45,7 @@ struct LaneRegs<double> {
   static Value floor(Value a) { return _mm256_floor_pd(a); }
   static Value gather(const double* base, Index i) { return _mm256_i32gather_pd(base, (__m128i)i, 8); }
   static int bits(Mask m) { return _mm256_movemask_pd((__m256d)m); }
+  static Value load(const double* p) { return _mm256_loadu_pd(p); }
   static void store(double* p, Value a) { _mm256_storeu_pd(p, a); }
 };
 
@@ -52,7 +54,8 @@ template <typename T>
 struct LaneIndex {
   using R = LaneRegs<T>;
   static constexpr int N = R::kWidth;
-  typename R::Index i;
+  using Reg = typename R::Index;
+  Reg i;
   // first, first + 1, ..., each capped at `last`
   static LaneIndex iota(int64_t first, int64_t last) {
     LaneIndex r;
@@ -68,6 +71,7 @@ template <typename T>
 struct LaneMask {
   typename LaneRegs<T>::Mask m;
   friend LaneMask operator&(LaneMask a, LaneMask b) { return {a.m & b.m}; }
+  friend LaneMask operator|(LaneMask a, LaneMask b) { return {a.m | b.m}; }
   // bit l set where lane l is true
   int bits() const { return LaneRegs<T>::bits(m); }
 };

@@ -78,6 +78,24 @@ struct StripSchedule {
   // fn(p) scatters particle p; called once per particle.
   template <typename Fn>
   void for_each(const Fn& fn) const {
+    for_each_strip([&](const int64_t* ps, int64_t count) {
+      for (int64_t i = 0; i < count; ++i) fn(ps[i]);
+    });
+  }
+
+  // fn(ps, count) scatters the particles ps[0..count) in that order, 1 <= count <= Block: a strip's particles in
+  // consecutive blocks of Block (the last one part-filled), for kernels that work on a block at a time.
+  template <int Block, typename Fn>
+  void for_each_block(const Fn& fn) const {
+    for_each_strip([&](const int64_t* ps, int64_t count) {
+      for (int64_t i = 0; i < count; i += Block) fn(ps + i, int(std::min<int64_t>(Block, count - i)));
+    });
+  }
+
+ private:
+  // fn(ps, count) once per non-empty strip, with its particles in order; the phases and threads as described above.
+  template <typename Fn>
+  void for_each_strip(const Fn& fn) const {
     std::vector<int64_t> bounds;
     for (int64_t phase = 0; phase < 2; ++phase) {
       const int64_t count = (num_strips - phase + 1) / 2;  // strips 2k + phase, k in [0, count)
@@ -99,7 +117,7 @@ struct StripSchedule {
         for (int64_t task = begin; task < end; ++task) {
           for (int64_t k = bounds[task]; k < bounds[task + 1]; ++k) {
             const int64_t s = 2 * k + phase;
-            for (int64_t i = start[s]; i < start[s + 1]; ++i) fn(order[i]);
+            if (start[s + 1] > start[s]) fn(order.data() + start[s], start[s + 1] - start[s]);
           }
         }
       });

@@ -13,7 +13,7 @@
 
 #include "../glue/substep_ops.h"
 #include "../kernel_args.h"
-#include "g2p_lanes.h"
+#include "transfer_lanes.h"
 #include "mpmtorch/advect.h"
 #include "mpmtorch/grid_update.h"
 #include "mpmtorch/material.h"
@@ -117,14 +117,25 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
   zero_nodes(grid_mass, nodes, 1);
   zero_nodes(grid_mom, nodes, D);
   const T dinv = inertia_inv<T, D, Order>(g);
-  schedule.for_each([&](int64_t p) {
-    Stencil<T, D, Order> st;  // a local: the grid stores below cannot alias it
-    st.build(Vec<T, D>::load(s.x + p * D), g);
-    if (keep_stencils != nullptr) keep_stencils[p] = st;
-    const Mat<T, D> A =
-        affine_momentum(s.m[p], s.vol[p], Mat<T, D>::load(s.C + p * D * D), stress.at(p), dt, dinv);
-    p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
-  });
+#if defined(MPMTORCH_CPU_LANES)
+  if (lanes_fit<T, D>(s.n, g.num_nodes())) {
+    const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol, stress.elastic == nullptr ? stress.tau : nullptr};
+    const auto stress_at = [&](int64_t p) { return stress.at(p); };
+    schedule.for_each_block<Lanes<T>::N>([&](const int64_t* ps, int count) {
+      p2g_block<T, D, Order>(ps, count, lanes, stress_at, g, dt, dinv, grid_mass, grid_mom, keep_stencils);
+    });
+  } else  // NOLINT(readability/braces): the scalar loop below is the other branch
+#endif
+  {
+    schedule.for_each([&](int64_t p) {
+      Stencil<T, D, Order> st;  // a local: the grid stores below cannot alias it
+      st.build(Vec<T, D>::load(s.x + p * D), g);
+      if (keep_stencils != nullptr) keep_stencils[p] = st;
+      const Mat<T, D> A =
+          affine_momentum(s.m[p], s.vol[p], Mat<T, D>::load(s.C + p * D * D), stress.at(p), dt, dinv);
+      p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
+    });
+  }
   at::parallel_for(nodes.begin, nodes.end, kNodeGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i)
       grid_update_node(gp, i, grid_mass[i], Vec<T, D>::load(grid_mom + i * D)).store(grid_v + i * D);
@@ -215,9 +226,16 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   T* const stress_kept = elastic != nullptr ? grid_mass + size_t(nodes) * (2 + 4 * D) : nullptr;
   std::atomic<int64_t> first_undefined{s.n};
   const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined};
-  // The stencils from the recomputed P2G serve the two passes after it (6-8% fewer instructions in a 2D backward).
-  const Scratch<Stencil<T, D, Order>> stencils(size_t(s.n));
-  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, stencils.data());
+#if defined(MPMTORCH_CPU_LANES)
+  const bool lanes = lanes_fit<T, D>(s.n, nodes);
+#else
+  const bool lanes = false;
+#endif
+  // The scalar passes read the stencils the recomputed P2G keeps (6-8% fewer instructions in a 2D backward); the
+  // lane passes build theirs again, which costs less than loading kept ones into lanes.
+  const Scratch<Stencil<T, D, Order>> stencils(lanes ? 0 : size_t(s.n));
+  build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v,
+                          lanes ? nullptr : stencils.data());
   st = stress.status(s.n);
   if (!st.ok()) return st;
 
@@ -228,6 +246,14 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   // G2P VJP, which scatters to the grid and gathers this particle's dL/dx in the same stencil loop.
   T* const grad_grid_v = grid_v + nodes * D;
   zero_nodes(grad_grid_v, active, D);
+#if defined(MPMTORCH_CPU_LANES)
+  if (lanes) {
+    const G2PVjpLaneArgs<T, D> args{s.x, F, v_new, C_new, gxn, gvn, gCn, gFn, grid_v, grad_grid_v, gx, gF};
+    schedule.for_each_block<Lanes<T>::N>([&](const int64_t* ps, int count) {
+      g2p_vjp_block<T, D, Order>(ps, count, args, g, dinv, dt, clamp, box);
+    });
+  } else  // NOLINT(readability/braces): the scalar loop below is the other branch
+#endif
   schedule.for_each([&](int64_t p) {
     const Stencil<T, D, Order>& st = stencils.data()[p];
     const Vec<T, D> xp = Vec<T, D>::load(s.x + p * D);
@@ -258,11 +284,37 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
       gmom.store(grad_grid_mom + i * D);
     }
   });
+  // dL/dtau of particle p: to out.tau, or pulled back through the built-in stress into gF and elastic_grads.
+  const auto store_grad_tau = [&](int64_t p, const Mat<T, D>& grad_tau) {
+    if (elastic == nullptr) {
+      grad_tau.store(gtau + p * D * D);
+      return;
+    }
+    // dL/dF gets the stress's pull-back added to the F-update's (stored by the pass above), in the order autograd
+    // adds the stress op's and the substep op's dL/dF: the same bits as the two ops.
+    Mat<T, D> grad_F_stress;
+    kirchhoff_stress_vjp<T>(elastic->material[p], Mat<T, D>::load(F + p * D * D), elastic->mu[p], elastic->lam[p],
+                            grad_tau, grad_F_stress, elastic_grads.mu[p], elastic_grads.lam[p]);
+    for (int a = 0; a < D; ++a)
+      for (int b = 0; b < D; ++b) gF[(p * D + a) * D + b] += grad_F_stress.m[a][b];
+  };
+  const T* const tau_used = elastic != nullptr ? stress_kept : s.tau;
+#if defined(MPMTORCH_CPU_LANES)
+  if (lanes) {
+    constexpr int64_t N = Lanes<T>::N;
+    const P2GVjpLaneArgs<T, D> args{s.n, s.x, s.v, s.C, s.m, s.vol, tau_used, grad_grid_mass, grad_grid_mom,
+                                    gx,  gv,  gC,  gm,  gvol};
+    at::parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) p2g_vjp_block<T, D, Order>(b, args, g, dt, dinv, store_grad_tau);
+    });
+    return st;
+  }
+#endif
   at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
       const Stencil<T, D, Order>& st = stencils.data()[p];
       const Mat<T, D> Cp = Mat<T, D>::load(s.C + p * D * D);
-      const Mat<T, D> taup = Mat<T, D>::load((elastic != nullptr ? stress_kept : s.tau) + p * D * D);
+      const Mat<T, D> taup = Mat<T, D>::load(tau_used + p * D * D);
       const Mat<T, D> A = affine_momentum(s.m[p], s.vol[p], Cp, taup, dt, dinv);
       Vec<T, D> grad_x, grad_v;
       Mat<T, D> grad_A;
@@ -279,17 +331,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
           grad_tau.m[a][b] = s_tau * grad_A.m[a][b];
         }
       }
-      if (elastic == nullptr) {
-        grad_tau.store(gtau + p * D * D);
-      } else {
-        // dL/dF gets the stress's pull-back added to the F-update's (stored by the pass above), in the order
-        // autograd adds the stress op's and the substep op's dL/dF: the same bits as the two ops.
-        Mat<T, D> grad_F_stress;
-        kirchhoff_stress_vjp<T>(elastic->material[p], Mat<T, D>::load(F + p * D * D), elastic->mu[p],
-                                elastic->lam[p], grad_tau, grad_F_stress, elastic_grads.mu[p], elastic_grads.lam[p]);
-        for (int a = 0; a < D; ++a)
-          for (int b = 0; b < D; ++b) gF[(p * D + a) * D + b] += grad_F_stress.m[a][b];
-      }
+      store_grad_tau(p, grad_tau);
       gm[p] = grad_m + frobenius_dot(grad_A, Cp);
       gvol[p] = -dt * dinv * frobenius_dot(grad_A, taup);
     }

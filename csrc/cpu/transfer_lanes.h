@@ -1,0 +1,517 @@
+// The CPU substep's per-particle passes over blocks of particles in SIMD lanes (lanes.h): P2G with the affine momentum,
+// and the forward's last pass (G2P, advection, F update). Per lane, the arithmetic of Stencil::build, p2g_particle,
+// g2p_particle, advect_position and update_deformation (mpmtorch/bspline.h, transfer.h, advect.h), most of it by
+// instantiating those templates for Lanes<T>. G2P's grid reads are real AVX2 gathers (vgatherdps), which GCC does not
+// emit for the scalar loop vectorized by `omp simd` (README, Speed); P2G computes its node contributions in lanes and
+// adds them to the grid one particle at a time, in the block's order, so each node receives its sums in the strip
+// schedule's order as in the scalar loop. The scalar loops stay the path of the baseline level.
+#pragma once
+
+#include "lanes.h"
+
+#if defined(MPMTORCH_CPU_LANES)
+
+#include <algorithm>
+#include <atomic>
+#include <climits>
+
+#include "cpu_backend.h"
+#include "mpmtorch/advect.h"
+#include "mpmtorch/bspline.h"
+#include "mpmtorch/transfer.h"
+
+namespace mpmtorch {
+
+// Whether the int32 lane indices can address the particle arrays and the grid of this call.
+template <typename T, int D>
+bool lanes_fit(int64_t n, int64_t nodes) {
+  return n * D * D < INT32_MAX && nodes * D < INT32_MAX;
+}
+
+// A block's stencils (Stencil::build per lane, without its bounds test: stencil_base_rows checked every particle
+// before the passes run).
+template <typename T, int D, int Order>
+struct LaneStencil {
+  using L = Lanes<T>;
+  using Index = LaneIndex<T>;
+  static constexpr int W = BSpline<Order>::kWidth;
+  Index base[D];  // first node per axis
+  Index first;    // flat index of the first node
+  L f[D], w[D][W], dw[D][W], dpos_axis[D][W];
+
+  LaneStencil(const Vec<L, D>& x, const GridSpec<T, D>& g) {
+    first.i = typename Index::Reg{};
+    for (int a = 0; a < D; ++a) {
+      const L xi = (x[a] - g.origin[a]) * g.inv_dx;
+      const L b = Order == 2 ? mpm_floor(xi - T(0.5)) : mpm_floor(xi) - T(1);  // BSpline<Order>::base
+      f[a] = xi - b;
+      BSpline<Order>::weights(f[a], w[a], dw[a]);
+      for (int i = 0; i < W; ++i) dpos_axis[a][i] = (T(i) - f[a]) * g.dx;
+      base[a] = whole_to_index(b);
+      first = first * int32_t(g.res[a]) + base[a];
+    }
+  }
+
+  // fn(k, offset, weight, dpos) for every stencil node in Stencil::for_each_node's order, or with WithGrad
+  // fn(k, offset, weight, grad_weight, dpos): k counts the nodes, offset is the node's flat index minus `first` (the
+  // same for every lane), grad_weight the weight's world-space gradient as Stencil::for_each_node<true> computes it.
+  template <bool WithGrad = false, typename Fn>
+  void for_each_node(const GridSpec<T, D>& g, Fn&& fn) const {
+    Vec<L, D> dpos, gw;
+    if constexpr (D == 2) {
+      MPM_UNROLL
+      for (int i = 0; i < W; ++i) {
+        dpos[0] = dpos_axis[0][i];
+        MPM_UNROLL
+        for (int j = 0; j < W; ++j) {
+          dpos[1] = dpos_axis[1][j];
+          const int k = i * W + j;
+          const int32_t offset = int32_t(i * g.res[1] + j);
+          if constexpr (WithGrad) {
+            gw[0] = dw[0][i] * g.inv_dx * w[1][j];
+            gw[1] = dw[1][j] * g.inv_dx * w[0][i];
+            fn(k, offset, w[0][i] * w[1][j], gw, dpos);
+          } else {
+            fn(k, offset, w[0][i] * w[1][j], dpos);
+          }
+        }
+      }
+    } else {
+      MPM_UNROLL
+      for (int i = 0; i < W; ++i) {
+        dpos[0] = dpos_axis[0][i];
+        MPM_UNROLL
+        for (int j = 0; j < W; ++j) {
+          dpos[1] = dpos_axis[1][j];
+          const L wij = w[0][i] * w[1][j];
+          MPM_UNROLL
+          for (int k = 0; k < W; ++k) {
+            dpos[2] = dpos_axis[2][k];
+            const int node = (i * W + j) * W + k;
+            const int32_t offset = int32_t((i * g.res[1] + j) * g.res[2] + k);
+            if constexpr (WithGrad) {
+              gw[0] = dw[0][i] * g.inv_dx * w[1][j] * w[2][k];
+              gw[1] = dw[1][j] * g.inv_dx * w[0][i] * w[2][k];
+              gw[2] = dw[2][k] * g.inv_dx * w[0][i] * w[1][j];
+              fn(node, offset, wij * w[2][k], gw, dpos);
+            } else {
+              fn(node, offset, wij * w[2][k], dpos);
+            }
+          }
+        }
+      }
+    }
+  }
+
+  // Lane l as the scalar Stencil the backward's later passes read.
+  void store_lane(int l, Stencil<T, D, Order>& s) const {
+    for (int a = 0; a < D; ++a) {
+      s.base[a] = base[a].i[l];
+      s.f[a] = f[a].v[l];
+      for (int i = 0; i < W; ++i) {
+        s.w[a][i] = w[a][i].v[l];
+        s.dw[a][i] = dw[a][i].v[l];
+      }
+    }
+  }
+};
+
+// Adds a block's node contributions to a grid of C values per node: contrib[k][c][l] to grid[(first[l] + offset[k]) * C
+// + c], for the lanes l < count one after another and each lane's nodes in order, so every node receives its sums in
+// the order of the scalar loop (lanes are the particles in the strip schedule's order).
+template <typename T, int K, int C, int N>
+void scatter_lanes(T* grid, const int32_t (&first)[N], const int32_t (&offset)[K], const T (&contrib)[K][C][N],
+                   int count) {
+  for (int l = 0; l < count; ++l) {
+    T* const base = grid + int64_t(first[l]) * C;
+    for (int k = 0; k < K; ++k)
+      for (int c = 0; c < C; ++c) base[int64_t(offset[k]) * C + c] += contrib[k][c][l];
+  }
+}
+
+// ------------------------------------------------------------------------------------------------------------ P2G
+
+// Where P2G reads: the particle arrays ([n, ...], indexed through the block's particle list) and the stress, from
+// `tau` ([n, D, D]) or, where tau is null, from stress_at(p) one particle at a time (the built-in material).
+template <typename T, int D>
+struct P2GLaneArgs {
+  const T* x;
+  const T* v;
+  const T* C;
+  const T* m;
+  const T* vol;
+  const T* tau;
+};
+
+// Scatters the `count` (1..N) particles ps[0..count) into grid_mass [nodes] and grid_mom [nodes, D], in that order;
+// `keep`, where given, receives each one's stencil at keep[p].
+template <typename T, int D, int Order, typename StressAt>
+void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const StressAt& stress_at,
+               const GridSpec<T, D>& g, T dt, T dinv, T* grid_mass, T* grid_mom, Stencil<T, D, Order>* keep) {
+  using L = Lanes<T>;
+  using Index = LaneIndex<T>;
+  constexpr int N = L::N;
+  constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;  // nodes per stencil
+  Index particle;
+  for (int l = 0; l < N; ++l) particle.i[l] = int32_t(ps[l < count ? l : count - 1]);
+
+  Vec<L, D> xp, vp, mv;
+  Mat<L, D> Cp, taup;
+  for (int c = 0; c < D; ++c) {
+    xp[c] = L::gather(a.x, particle * D + c);
+    vp[c] = L::gather(a.v, particle * D + c);
+    for (int d = 0; d < D; ++d) Cp.m[c][d] = L::gather(a.C, particle * (D * D) + (c * D + d));
+  }
+  if (a.tau != nullptr) {
+    for (int c = 0; c < D; ++c)
+      for (int d = 0; d < D; ++d) taup.m[c][d] = L::gather(a.tau, particle * (D * D) + (c * D + d));
+  } else {
+    alignas(32) T tau_lanes[D * D][N];
+    for (int l = 0; l < N; ++l) {
+      const Mat<T, D> t = l < count ? stress_at(ps[l]) : Mat<T, D>::zero();
+      for (int e = 0; e < D * D; ++e) tau_lanes[e][l] = t.m[e / D][e % D];
+    }
+    for (int c = 0; c < D; ++c)
+      for (int d = 0; d < D; ++d) taup.m[c][d] = L(LaneRegs<T>::load(tau_lanes[c * D + d]));
+  }
+  const L m = L::gather(a.m, particle);
+  const Mat<L, D> A = affine_momentum(m, L::gather(a.vol, particle), Cp, taup, L(dt), L(dinv));
+  for (int c = 0; c < D; ++c) mv[c] = m * vp[c];
+
+  const LaneStencil<T, D, Order> st(xp, g);
+  alignas(32) T mass[K][1][N];  // per node: w m
+  alignas(32) T mom[K][D][N];   // w (m v + A dpos)
+  int32_t offset[K];
+  st.for_each_node(g, [&](int k, int32_t off, const L& weight, const Vec<L, D>& dpos) {
+    offset[k] = off;
+    (weight * m).store(mass[k][0]);
+    const Vec<L, D> momentum = affine_at(mv, A, dpos);
+    for (int c = 0; c < D; ++c) (weight * momentum[c]).store(mom[k][c]);
+  });
+  alignas(32) int32_t first[N];
+  for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
+  scatter_lanes(grid_mass, first, offset, mass, count);
+  scatter_lanes(grid_mom, first, offset, mom, count);
+  if (keep != nullptr)
+    for (int l = 0; l < count; ++l) st.store_lane(l, keep[ps[l]]);
+}
+
+// -------------------------------------------------------------------------------------------------------- G2P VJP
+
+// The backward's G2P VJP pass (strip order: it scatters dL/dv_i). Reads the step's x [n, D] and F [n, D, D], the
+// forward's v' and C', the incoming dL/dx', dL/dv', dL/dC', dL/dF' and the recomputed grid_v [nodes, D]; adds to
+// grad_grid_v [nodes, D] and writes dL/dx (through x' and the G2P weights) and dL/dF (through F').
+template <typename T, int D>
+struct G2PVjpLaneArgs {
+  const T* x;
+  const T* F;
+  const T* v_new;
+  const T* C_new;
+  const T* grad_x_new;
+  const T* grad_v_new;
+  const T* grad_C_new;
+  const T* grad_F_new;
+  const T* grid_v;
+  T* grad_grid_v;
+  T* grad_x;
+  T* grad_F;
+};
+
+// The `count` (1..N) particles ps[0..count), as the scalar pass computes them (advect_position's clamp test,
+// update_deformation_vjp, g2p_particle_vjp).
+template <typename T, int D, int Order>
+void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, const GridSpec<T, D>& g, T dinv,
+                   T dt, bool clamp, const ClampBox<T, D, Order>& box) {
+  using L = Lanes<T>;
+  using Index = LaneIndex<T>;
+  constexpr int N = L::N;
+  constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;
+  Index particle;
+  for (int l = 0; l < N; ++l) particle.i[l] = int32_t(ps[l < count ? l : count - 1]);
+
+  Vec<L, D> xp, vp, gx_dir, gvp;
+  Mat<L, D> Cp, Fp, gCp, gFn;
+  for (int c = 0; c < D; ++c) {
+    xp[c] = L::gather(a.x, particle * D + c);
+    vp[c] = L::gather(a.v_new, particle * D + c);
+    for (int d = 0; d < D; ++d) {
+      const Index e = particle * (D * D) + (c * D + d);
+      Cp.m[c][d] = L::gather(a.C_new, e);
+      Fp.m[c][d] = L::gather(a.F, e);
+      gCp.m[c][d] = L::gather(a.grad_C_new, e);
+      gFn.m[c][d] = L::gather(a.grad_F_new, e);
+    }
+  }
+  // dL/dx' reaches x and v' only where the clamp of advect_position was not active.
+  const L shift0 = clamp && box.tile_width > T(0)
+                       ? mpm_floor((xp[0] - box.origin0) / box.tile_width) * box.tile_width
+                       : L(T(0));
+  for (int c = 0; c < D; ++c) {
+    const L gxn = L::gather(a.grad_x_new, particle * D + c);
+    gx_dir[c] = gxn;
+    if (clamp) {
+      const L xn = xp[c] + dt * vp[c];
+      const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
+      const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
+      gx_dir[c] = where((xn < lo) | (xn > hi), L(T(0)), gxn);
+    }
+    gvp[c] = L::gather(a.grad_v_new, particle * D + c) + dt * gx_dir[c];
+  }
+  Mat<L, D> grad_F;
+  update_deformation_vjp(Fp, Cp, L(dt), gFn, gCp, grad_F);
+
+  // g2p_particle_vjp
+  const LaneStencil<T, D, Order> st(xp, g);
+  Mat<L, D> grad_C_dinv;  // D^-1 gC
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) grad_C_dinv.m[c][d] = dinv * gCp.m[c][d];
+  Vec<L, D> grad_x = Vec<L, D>::zero(), sum_wv = Vec<L, D>::zero();
+  alignas(32) T grad_grid[K][D][N];  // per node: w (gv + D^-1 gC dpos)
+  int32_t offset[K];
+  st.template for_each_node<true>(
+      g, [&](int k, int32_t off, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
+        offset[k] = off;
+        const Vec<L, D> h = affine_at(gvp, grad_C_dinv, dpos);
+        for (int c = 0; c < D; ++c) (w * h[c]).store(grad_grid[k][c]);
+        const Index node = (st.first + off) * D;
+        Vec<L, D> vi;
+        for (int c = 0; c < D; ++c) vi[c] = L::gather(a.grid_v, node + c);
+        L through_w = L(T(0));
+        for (int c = 0; c < D; ++c) through_w += vi[c] * h[c];
+        for (int c = 0; c < D; ++c) {
+          grad_x[c] += gw[c] * through_w;
+          sum_wv[c] += w * vi[c];
+        }
+      });
+  const Vec<L, D> gCtv = matvec_t(grad_C_dinv, sum_wv);
+  for (int c = 0; c < D; ++c) grad_x[c] = gx_dir[c] + (grad_x[c] - gCtv[c]);
+
+  alignas(32) int32_t first[N];
+  for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
+  scatter_lanes(a.grad_grid_v, first, offset, grad_grid, count);
+  alignas(32) T out[D + D * D][N];
+  for (int c = 0; c < D; ++c) {
+    grad_x[c].store(out[c]);
+    for (int d = 0; d < D; ++d) grad_F.m[c][d].store(out[D + c * D + d]);
+  }
+  for (int l = 0; l < count; ++l) {
+    const int64_t p = ps[l];
+    for (int c = 0; c < D; ++c) a.grad_x[p * D + c] = out[c][l];
+    for (int e = 0; e < D * D; ++e) a.grad_F[p * D * D + e] = out[D + e][l];
+  }
+}
+
+// -------------------------------------------------------------------------------------------------------- P2G VJP
+
+// The backward's P2G VJP pass (a pure gather, particles in index order): reads the step's inputs ([n, ...]), its stress
+// `tau` [n, D, D] (the stress tensor, or the built-in stress the recomputed P2G kept) and the grid's dL/dm_i [nodes],
+// dL/d(mv)_i [nodes, D]; adds dL/dx to grad_x and writes dL/dv, dL/dC, dL/dm, dL/dV.
+template <typename T, int D>
+struct P2GVjpLaneArgs {
+  int64_t n;
+  const T* x;
+  const T* v;
+  const T* C;
+  const T* m;
+  const T* vol;
+  const T* tau;
+  const T* grad_grid_mass;
+  const T* grad_grid_mom;
+  T* grad_x;
+  T* grad_v;
+  T* grad_C;
+  T* grad_m;
+  T* grad_vol;
+};
+
+// Particles block * N .. block * N + N - 1, as the scalar pass computes them (p2g_particle_vjp and the chain through
+// A = m C - dt V D^-1 tau); dL/dtau of each particle goes to on_grad_tau(p, grad_tau), in particle order.
+template <typename T, int D, int Order, typename OnGradTau>
+void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<T, D>& g, T dt, T dinv,
+                   const OnGradTau& on_grad_tau) {
+  using L = Lanes<T>;
+  using Index = LaneIndex<T>;
+  constexpr int N = L::N;
+  const int64_t p0 = block * N;
+  const int valid = int(std::min<int64_t>(N, a.n - p0));
+  const Index particle = Index::iota(p0, a.n - 1);
+
+  Vec<L, D> xp, vp, mv;
+  Mat<L, D> Cp, taup;
+  for (int c = 0; c < D; ++c) {
+    xp[c] = L::gather(a.x, particle * D + c);
+    vp[c] = L::gather(a.v, particle * D + c);
+    for (int d = 0; d < D; ++d) {
+      Cp.m[c][d] = L::gather(a.C, particle * (D * D) + (c * D + d));
+      taup.m[c][d] = L::gather(a.tau, particle * (D * D) + (c * D + d));
+    }
+  }
+  const L m = L::gather(a.m, particle);
+  const L vol = L::gather(a.vol, particle);
+  const Mat<L, D> A = affine_momentum(m, vol, Cp, taup, L(dt), L(dinv));
+  for (int c = 0; c < D; ++c) mv[c] = m * vp[c];
+
+  // p2g_particle_vjp
+  const LaneStencil<T, D, Order> st(xp, g);
+  Vec<L, D> grad_x = Vec<L, D>::zero(), sum_wgp = Vec<L, D>::zero();
+  Mat<L, D> grad_A = Mat<L, D>::zero();
+  L grad_m = L(T(0));
+  st.template for_each_node<true>(
+      g, [&](int, int32_t off, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
+        const Index node = st.first + off;
+        const L gm = L::gather(a.grad_grid_mass, node);
+        Vec<L, D> gp;
+        for (int c = 0; c < D; ++c) gp[c] = L::gather(a.grad_grid_mom, node * D + c);
+        const Vec<L, D> momentum = affine_at(mv, A, dpos);
+        L gp_dot_contrib = L(T(0));
+        for (int c = 0; c < D; ++c) gp_dot_contrib += gp[c] * momentum[c];
+        const L through_w = gm * m + gp_dot_contrib;
+        for (int c = 0; c < D; ++c) grad_x[c] += gw[c] * through_w;
+        for (int c = 0; c < D; ++c) {
+          sum_wgp[c] += w * gp[c];
+          for (int d = 0; d < D; ++d) grad_A.m[c][d] += w * gp[c] * dpos[d];
+        }
+        grad_m += w * gm;
+      });
+  for (int c = 0; c < D; ++c) grad_m += vp[c] * sum_wgp[c];
+  const Vec<L, D> At = matvec_t(A, sum_wgp);
+  Vec<L, D> grad_v;
+  for (int c = 0; c < D; ++c) {
+    grad_x[c] -= At[c];
+    grad_v[c] = m * sum_wgp[c];
+  }
+
+  // the chain through A
+  const L s_tau = -dt * vol * dinv;
+  Mat<L, D> grad_C, grad_tau;
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) {
+      grad_C.m[c][d] = m * grad_A.m[c][d];
+      grad_tau.m[c][d] = s_tau * grad_A.m[c][d];
+    }
+  const L grad_mass = grad_m + frobenius_dot(grad_A, Cp);
+  const L grad_vol = -dt * dinv * frobenius_dot(grad_A, taup);
+
+  // Lanes to the outputs, one particle at a time (see g2p_advect_block).
+  constexpr int K = 2 * D + 2 * D * D + 2;
+  alignas(32) T out[K][N];
+  for (int c = 0; c < D; ++c) {
+    grad_x[c].store(out[c]);
+    grad_v[c].store(out[D + c]);
+    for (int d = 0; d < D; ++d) {
+      grad_C.m[c][d].store(out[2 * D + c * D + d]);
+      grad_tau.m[c][d].store(out[2 * D + D * D + c * D + d]);
+    }
+  }
+  grad_mass.store(out[K - 2]);
+  grad_vol.store(out[K - 1]);
+  for (int l = 0; l < valid; ++l) {
+    const int64_t p = p0 + l;
+    Mat<T, D> gtau;
+    for (int c = 0; c < D; ++c) {
+      a.grad_x[p * D + c] += out[c][l];
+      a.grad_v[p * D + c] = out[D + c][l];
+      for (int d = 0; d < D; ++d) {
+        a.grad_C[(p * D + c) * D + d] = out[2 * D + c * D + d][l];
+        gtau.m[c][d] = out[2 * D + D * D + c * D + d][l];
+      }
+    }
+    a.grad_m[p] = out[K - 2][l];
+    a.grad_vol[p] = out[K - 1][l];
+    on_grad_tau(p, gtau);
+  }
+}
+
+// ------------------------------------------------------------------------------------------ G2P, advect, F update
+
+// Where the forward's last pass reads and writes: particle arrays are [n, D] / [n, D, D], grid_v is [nodes, D].
+template <typename T, int D>
+struct G2PLaneArgs {
+  int64_t n;
+  const T* x;
+  const T* F;
+  const T* grid_v;
+  T* x_new;
+  T* v_new;
+  T* C_new;
+  T* F_new;
+};
+
+// Particles block * N .. block * N + N - 1 (lanes past n repeat particle n - 1 and are not stored). A particle whose
+// v', C' or F' is not finite is recorded in first_bad, as the scalar loop does.
+template <typename T, int D, int Order>
+void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<T, D>& g, T dinv, T dt, bool clamp,
+                      const ClampBox<T, D, Order>& box, std::atomic<int64_t>& first_bad) {
+  using L = Lanes<T>;
+  using Index = LaneIndex<T>;
+  constexpr int N = L::N;
+  const int64_t p0 = block * N;
+  const int valid = int(std::min<int64_t>(N, a.n - p0));
+  const Index particle = Index::iota(p0, a.n - 1);
+
+  Vec<L, D> xp;
+  for (int c = 0; c < D; ++c) xp[c] = L::gather(a.x, particle * D + c);
+  const LaneStencil<T, D, Order> st(xp, g);
+  const Index first = st.first * D;
+  Vec<L, D> vp = Vec<L, D>::zero();
+  Mat<L, D> Cp = Mat<L, D>::zero();
+  st.for_each_node(g, [&](int, int32_t off, const L& weight, const Vec<L, D>& dpos) {
+    const Index at = first + off * D;
+    for (int c = 0; c < D; ++c) {
+      const L vi = L::gather(a.grid_v, at + c);
+      vp[c] += weight * vi;
+      for (int d = 0; d < D; ++d) Cp.m[c][d] += weight * vi * dpos[d];
+    }
+  });
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) Cp.m[c][d] *= dinv;
+
+  // advect_position, with the clamp as selects
+  Vec<L, D> xn;
+  const L shift0 = clamp && box.tile_width > T(0)
+                       ? mpm_floor((xp[0] - box.origin0) / box.tile_width) * box.tile_width
+                       : L(T(0));
+  for (int c = 0; c < D; ++c) {
+    xn[c] = xp[c] + dt * vp[c];
+    if (clamp) {
+      const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
+      const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
+      xn[c] = where(xn[c] < lo, lo, where(xn[c] > hi, hi, xn[c]));
+    }
+  }
+
+  Mat<L, D> Fp;
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) Fp.m[c][d] = L::gather(a.F, particle * (D * D) + (c * D + d));
+  Fp = update_deformation(Fp, Cp, L(dt));
+
+  const int bad = ~(finite(vp) & finite(Cp) & finite(Fp)).bits() & ((1 << valid) - 1);
+  if (bad != 0) record_first(first_bad, p0 + __builtin_ctz(unsigned(bad)));
+
+  // Lanes to the [n, D] / [n, D, D] outputs: through a block-sized buffer, one particle's values at a time.
+  constexpr int K = 2 * D + 2 * D * D;
+  alignas(32) T out[K][N];
+  for (int c = 0; c < D; ++c) {
+    xn[c].store(out[c]);
+    vp[c].store(out[D + c]);
+    for (int d = 0; d < D; ++d) {
+      Cp.m[c][d].store(out[2 * D + c * D + d]);
+      Fp.m[c][d].store(out[2 * D + D * D + c * D + d]);
+    }
+  }
+  for (int l = 0; l < valid; ++l) {
+    const int64_t p = p0 + l;
+    for (int c = 0; c < D; ++c) {
+      a.x_new[p * D + c] = out[c][l];
+      a.v_new[p * D + c] = out[D + c][l];
+    }
+    for (int e = 0; e < D * D; ++e) {
+      a.C_new[p * D * D + e] = out[2 * D + e][l];
+      a.F_new[p * D * D + e] = out[2 * D + D * D + e][l];
+    }
+  }
+}
+
+}  // namespace mpmtorch
+
+#endif  // MPMTORCH_CPU_LANES
