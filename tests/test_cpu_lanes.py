@@ -1,7 +1,8 @@
-"""The CPU forward's SIMD pass (csrc/cpu/transfer_lanes.h: G2P, advection and F update for blocks of 8 float32 or 4 float64
-particles in AVX2 lanes; the scalar loop at the baseline level). Particle counts that leave the last block part-filled,
-2D and 3D, both spline orders, clamped moves and tiled grids, against the pure-torch twin; and its non-finite report
-names the particle, whichever lane it sits in."""
+"""The CPU substep's SIMD passes (csrc/cpu/transfer_lanes.h: P2G, G2P with advection and F update, and their VJPs, for
+blocks of 8 float32 or 4 float64 particles in AVX2 lanes; the scalar loops at the baseline level). Particle counts that
+leave the last block part-filled, 2D and 3D, both spline orders, clamped moves and tiled grids, stress tensors and the
+built-in materials, against the pure-torch twin; and the non-finite report names the particle, whichever lane it
+sits in."""
 import math
 
 import pytest
@@ -91,25 +92,33 @@ def _grads(fn, tensors: dict, names: tuple, kw: dict, seed: int) -> dict:
     return dict(zip(names, torch.autograd.grad(loss, [leaves[k] for k in names])))
 
 
-@pytest.mark.parametrize("elastic", [False, True], ids=["stress", "elastic"])
+@pytest.mark.parametrize("stress", ["tensor", "mixed", "corotated"])
 @pytest.mark.parametrize("order", [2, 3], ids=["quadratic", "cubic"])
 @pytest.mark.parametrize("dim", [2, 3], ids=["2d", "3d"])
 @pytest.mark.parametrize("n", [1, 5, 19])
-def test_part_filled_blocks_backward_matches_the_twin(n, dim, order, elastic):
-    """The backward's recomputed P2G and its P2G VJP pass run in lanes too: float64 gradients of every input against
-    autograd through the twin."""
+def test_part_filled_blocks_backward_matches_the_twin(n, dim, order, stress):
+    """The backward's recomputed P2G, its G2P VJP and P2G VJP passes run in lanes too: float64 gradients of every
+    input against autograd through the twin. `stress`: a stress tensor, or the built-in materials, mixed or all
+    fixed-corotated (a 2D block of those evaluates the stress and its VJP in lanes; one particle's F is a reflection,
+    where the closest rotation is singular and R = I is selected)."""
     tensors, kw = _scene(n, dim, order, torch.float64, seed=n + 7 * dim + order)
-    if elastic:
-        stress = tensors.pop("stress")
+    if stress != "tensor":
+        del tensors["stress"]
         mass, vol = tensors.pop("mass"), tensors.pop("vol")
         gen = torch.Generator().manual_seed(n)
+        material = (torch.randint(0, 3, (n,), generator=gen, dtype=torch.int32) if stress == "mixed"
+                    else torch.zeros(n, dtype=torch.int32))
+        if stress == "corotated":
+            tensors["F"][n // 2] = torch.diag(torch.tensor([1.0] + [-1.0] + [1.0] * (dim - 2), dtype=torch.float64))
         tensors.update(mu=torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10,
                        lam=torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10,
-                       material=torch.randint(0, 3, (n,), generator=gen, dtype=torch.int32), mass=mass, vol=vol)
-        del stress
+                       material=material, mass=mass, vol=vol)
         fn, names = mpmtorch.substep_elastic, ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
     else:
         fn, names = mpmtorch.substep, ("x", "v", "C", "F", "stress", "mass", "vol")
+    for name, a, b in zip(("x_new", "v_new", "C_new", "F_new"), fn(*tensors.values(), **kw),
+                          fn(*tensors.values(), **kw, backend="reference")):
+        assert_close(a, b, tol=4 * REL_TOL[torch.float64], what=f"{name} n={n}")
     got = _grads(fn, tensors, names, kw, seed=n)
     want = _grads(lambda *a, **k: fn(*a, **k, backend="reference"), tensors, names, kw, seed=n)
     # dL/dm sums terms far larger than itself (its error is ~1e-9 of its size at every level, baseline included), so

@@ -1,12 +1,13 @@
 // SIMD lanes for the CPU kernels: one value per particle of a block of 8 (float) or 4 (double) particles, in one
-// AVX2 register. Lanes<T> has the arithmetic of a scalar T, so the shared device templates that only add and multiply
-// (Vec, Mat, matmul, update_deformation, BSpline<Order>::weights) compile for a whole block as they are; what needs
-// lanes of its own (gathers, floor, comparisons and selects) is here.
+// AVX2 register. Lanes<T> has the arithmetic of a scalar T, so the shared device templates written as straight-line
+// code (Vec, Mat, matmul, update_deformation, BSpline<Order>::weights, the 2D fixed-corotated stress and its VJP)
+// compile for a whole block as they are; what needs lanes of its own (gathers, floor, sqrt, comparisons and
+// mpm_select) is here.
 //
 // Compiled only where the compiler targets AVX2 and FMA (the avx2 / avx512 / native kernel levels, setup.py); the
 // baseline level has no MPMTORCH_CPU_LANES and keeps the scalar loops, as does a MPMTORCH_IDENTICAL_LEVELS=1 build
-// (setup.py), whose levels promise the baseline's bits. Every lane does the same operations in the same
-// order, so a particle's result does not depend on which lane or block it falls in (thread-count determinism).
+// (setup.py), whose levels promise the baseline's bits. Every lane does the same operations in the same order, so a
+// particle's result does not depend on which lane or block it falls in (thread-count determinism).
 #pragma once
 
 #if defined(__AVX2__) && defined(__FMA__) && !defined(MPMTORCH_IDENTICAL_LEVELS)
@@ -30,6 +31,7 @@ struct LaneRegs<float> {
   using Index = int32_t __attribute__((vector_size(32)));   // 8 int32
   static Value set1(float s) { return _mm256_set1_ps(s); }
   static Value floor(Value a) { return _mm256_floor_ps(a); }
+  static Value sqrt(Value a) { return _mm256_sqrt_ps(a); }
   static Value gather(const float* base, Index i) { return _mm256_i32gather_ps(base, (__m256i)i, 4); }
   static int bits(Mask m) { return _mm256_movemask_ps((__m256)m); }
   static Value load(const float* p) { return _mm256_loadu_ps(p); }
@@ -43,6 +45,7 @@ struct LaneRegs<double> {
   using Index = int32_t __attribute__((vector_size(16)));   // 4 int32
   static Value set1(double s) { return _mm256_set1_pd(s); }
   static Value floor(Value a) { return _mm256_floor_pd(a); }
+  static Value sqrt(Value a) { return _mm256_sqrt_pd(a); }
   static Value gather(const double* base, Index i) { return _mm256_i32gather_pd(base, (__m128i)i, 8); }
   static int bits(Mask m) { return _mm256_movemask_pd((__m256d)m); }
   static Value load(const double* p) { return _mm256_loadu_pd(p); }
@@ -103,13 +106,21 @@ struct Lanes {
 };
 
 template <typename T>
+struct ScalarOf<Lanes<T>> {
+  using type = T;
+};
+
+template <typename T>
+MPM_HOST_DEVICE Lanes<T> mpm_sqrt(Lanes<T> a) {
+  return Lanes<T>(LaneRegs<T>::sqrt(a.v));
+}
+template <typename T>
+MPM_HOST_DEVICE Lanes<T> mpm_select(LaneMask<T> m, Lanes<T> a, Lanes<T> b) {
+  return Lanes<T>(m.m ? a.v : b.v);
+}
+template <typename T>
 MPM_HOST_DEVICE Lanes<T> mpm_floor(Lanes<T> a) {
   return Lanes<T>(LaneRegs<T>::floor(a.v));
-}
-// where(m, a, b): a in the lanes where m is true, b elsewhere
-template <typename T>
-MPM_HOST_DEVICE Lanes<T> where(LaneMask<T> m, Lanes<T> a, Lanes<T> b) {
-  return Lanes<T>(m.m ? a.v : b.v);
 }
 // A whole-number value per lane (floor's result) as the int32 index part it is.
 template <typename T>

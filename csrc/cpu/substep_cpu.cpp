@@ -74,6 +74,13 @@ void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
   });
 }
 
+// Whether the particles ps[0..count) are all of fixed-corotated material (the block's stress then runs in lanes).
+inline bool all_fixed_corotated(const int32_t* material, const int64_t* ps, int count) {
+  bool all = true;
+  for (int l = 0; l < count; ++l) all = all && material[ps[l]] == kFixedCorotated;
+  return all;
+}
+
 // Where a substep's Kirchhoff stress comes from: the stress tensor (substep: ParticleInputs::tau), or the built-in
 // material of F evaluated here (substep_elastic: `elastic`). `keep`, where given, receives each particle's stress (the
 // backward reuses it in the P2G VJP instead of evaluating a 3D polar decomposition twice).
@@ -96,6 +103,40 @@ struct StressSource {
     if (keep != nullptr) t.store(keep + p * D * D);
     return t;
   }
+#if defined(MPMTORCH_CPU_LANES)
+  // The stress of a block of particles for the lane passes (transfer_lanes.h; `particle`: ps[0..count) as lanes):
+  // gathered from tau; evaluated in lanes for a 2D block all of fixed-corotated material (the common body); otherwise
+  // at(p) per particle.
+  Mat<Lanes<T>, D> lanes(const LaneIndex<T>& particle, const int64_t* ps, int count) const {
+    using L = Lanes<T>;
+    Mat<L, D> t;
+    if (elastic == nullptr) {
+      for (int a = 0; a < D; ++a)
+        for (int b = 0; b < D; ++b) t.m[a][b] = L::gather(tau, particle * (D * D) + (a * D + b));
+      return t;
+    }
+    if constexpr (D == 2) {
+      if (all_fixed_corotated(elastic->material, ps, count)) {
+        Mat<L, 2> Fp;
+        for (int a = 0; a < 2; ++a)
+          for (int b = 0; b < 2; ++b) Fp.m[a][b] = L::gather(F, particle * 4 + (a * 2 + b));
+        t = fixed_corotated_stress_2d(Fp, L::gather(elastic->mu, particle), L::gather(elastic->lam, particle));
+        if (keep != nullptr)
+          for (int l = 0; l < count; ++l)
+            for (int e = 0; e < 4; ++e) keep[ps[l] * 4 + e] = t.m[e / 2][e % 2].v[l];
+        return t;
+      }
+    }
+    alignas(32) T lane_values[D * D][L::N];
+    for (int l = 0; l < L::N; ++l) {
+      const Mat<T, D> one = l < count ? at(ps[l]) : Mat<T, D>::zero();
+      for (int e = 0; e < D * D; ++e) lane_values[e][l] = one.m[e / D][e % D];
+    }
+    for (int a = 0; a < D; ++a)
+      for (int b = 0; b < D; ++b) t.m[a][b] = L(LaneRegs<T>::load(lane_values[a * D + b]));
+    return t;
+  }
+#endif
   // The status of an undefined built-in stress, as the stress op reports it (csrc/cpu/material_cpu.cpp).
   Status status(int64_t n) const {
     if (elastic == nullptr) return {};
@@ -119,10 +160,12 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
   const T dinv = inertia_inv<T, D, Order>(g);
 #if defined(MPMTORCH_CPU_LANES)
   if (lanes_fit<T, D>(s.n, g.num_nodes())) {
-    const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol, stress.elastic == nullptr ? stress.tau : nullptr};
-    const auto stress_at = [&](int64_t p) { return stress.at(p); };
+    const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol};
+    const auto stress_of = [&](const LaneIndex<T>& particle, const int64_t* ps, int count) {
+      return stress.lanes(particle, ps, count);
+    };
     schedule.for_each_block<Lanes<T>::N>([&](const int64_t* ps, int count) {
-      p2g_block<T, D, Order>(ps, count, lanes, stress_at, g, dt, dinv, grid_mass, grid_mom, keep_stencils);
+      p2g_block<T, D, Order>(ps, count, lanes, stress_of, g, dt, dinv, grid_mass, grid_mom, keep_stencils);
     });
   } else  // NOLINT(readability/braces): the scalar loop below is the other branch
 #endif
@@ -304,8 +347,33 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
     constexpr int64_t N = Lanes<T>::N;
     const P2GVjpLaneArgs<T, D> args{s.n, s.x, s.v, s.C, s.m, s.vol, tau_used, grad_grid_mass, grad_grid_mom,
                                     gx,  gv,  gC,  gm,  gvol};
+    // A 2D block all of fixed-corotated material pulls dL/dtau back through its stress in lanes.
+    const auto grad_tau_lanes = [&](const LaneIndex<T>& particle, int64_t p0, int valid,
+                                    const Mat<Lanes<T>, D>& grad_tau) {
+      using L = Lanes<T>;
+      if constexpr (D == 2) {
+        int64_t ps[L::N];
+        for (int l = 0; l < valid; ++l) ps[l] = p0 + l;
+        if (elastic != nullptr && all_fixed_corotated(elastic->material, ps, valid)) {
+          Mat<L, 2> Fp, grad_F_stress;
+          for (int a = 0; a < 2; ++a)
+            for (int b = 0; b < 2; ++b) Fp.m[a][b] = L::gather(F, particle * 4 + (a * 2 + b));
+          L grad_mu, grad_lam;
+          fixed_corotated_stress_2d_vjp(Fp, L::gather(elastic->mu, particle), L::gather(elastic->lam, particle),
+                                        grad_tau, grad_F_stress, grad_mu, grad_lam);
+          for (int l = 0; l < valid; ++l) {
+            const int64_t p = p0 + l;
+            for (int e = 0; e < 4; ++e) gF[p * 4 + e] += grad_F_stress.m[e / 2][e % 2].v[l];
+            elastic_grads.mu[p] = grad_mu.v[l];
+            elastic_grads.lam[p] = grad_lam.v[l];
+          }
+          return;
+        }
+      }
+      for (int l = 0; l < valid; ++l) store_grad_tau(p0 + l, lane_of(grad_tau, l));
+    };
     at::parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) p2g_vjp_block<T, D, Order>(b, args, g, dt, dinv, store_grad_tau);
+      for (int64_t b = begin; b < end; ++b) p2g_vjp_block<T, D, Order>(b, args, g, dt, dinv, grad_tau_lanes);
     });
     return st;
   }

@@ -118,21 +118,29 @@ struct LaneStencil {
 
 // Adds a block's node contributions to a grid of C values per node: contrib[k][c][l] to grid[(first[l] + offset[k]) * C
 // + c], for the lanes l < count one after another and each lane's nodes in order, so every node receives its sums in
-// the order of the scalar loop (lanes are the particles in the strip schedule's order).
-template <typename T, int K, int C, int N>
+// the order of the scalar loop (lanes are the particles in the strip schedule's order). A stencil row's W nodes are
+// consecutive in the grid, so only the row starts are read from offset; within a row the addresses are constants.
+template <int W, typename T, int K, int C, int N>
 void scatter_lanes(T* grid, const int32_t (&first)[N], const int32_t (&offset)[K], const T (&contrib)[K][C][N],
                    int count) {
+  constexpr int R = K / W;  // stencil rows
+  int64_t row[R];
+  for (int r = 0; r < R; ++r) row[r] = int64_t(offset[r * W]) * C;
   for (int l = 0; l < count; ++l) {
     T* const base = grid + int64_t(first[l]) * C;
-    for (int k = 0; k < K; ++k)
-      for (int c = 0; c < C; ++c) base[int64_t(offset[k]) * C + c] += contrib[k][c][l];
+#pragma GCC unroll 16
+    for (int r = 0; r < R; ++r) {
+      T* const at = base + row[r];
+      MPM_UNROLL
+      for (int j = 0; j < W; ++j)
+        for (int c = 0; c < C; ++c) at[j * C + c] += contrib[r * W + j][c][l];
+    }
   }
 }
 
 // ------------------------------------------------------------------------------------------------------------ P2G
 
-// Where P2G reads: the particle arrays ([n, ...], indexed through the block's particle list) and the stress, from
-// `tau` ([n, D, D]) or, where tau is null, from stress_at(p) one particle at a time (the built-in material).
+// Where P2G reads: the particle arrays ([n, ...], indexed through the block's particle list).
 template <typename T, int D>
 struct P2GLaneArgs {
   const T* x;
@@ -140,13 +148,13 @@ struct P2GLaneArgs {
   const T* C;
   const T* m;
   const T* vol;
-  const T* tau;
 };
 
-// Scatters the `count` (1..N) particles ps[0..count) into grid_mass [nodes] and grid_mom [nodes, D], in that order;
-// `keep`, where given, receives each one's stencil at keep[p].
-template <typename T, int D, int Order, typename StressAt>
-void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const StressAt& stress_at,
+// Scatters the `count` (1..N) particles ps[0..count) into grid_mass [nodes] and grid_mom [nodes, D], in that order.
+// Their Kirchhoff stress is stress_of(particle, ps, count), a Mat<Lanes<T>, D> (`particle`: ps as lane indices, the
+// lanes past count repeating the last one); `keep`, where given, receives each particle's stencil at keep[p].
+template <typename T, int D, int Order, typename StressOf>
+void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const StressOf& stress_of,
                const GridSpec<T, D>& g, T dt, T dinv, T* grid_mass, T* grid_mom, Stencil<T, D, Order>* keep) {
   using L = Lanes<T>;
   using Index = LaneIndex<T>;
@@ -156,24 +164,13 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
   for (int l = 0; l < N; ++l) particle.i[l] = int32_t(ps[l < count ? l : count - 1]);
 
   Vec<L, D> xp, vp, mv;
-  Mat<L, D> Cp, taup;
+  Mat<L, D> Cp;
   for (int c = 0; c < D; ++c) {
     xp[c] = L::gather(a.x, particle * D + c);
     vp[c] = L::gather(a.v, particle * D + c);
     for (int d = 0; d < D; ++d) Cp.m[c][d] = L::gather(a.C, particle * (D * D) + (c * D + d));
   }
-  if (a.tau != nullptr) {
-    for (int c = 0; c < D; ++c)
-      for (int d = 0; d < D; ++d) taup.m[c][d] = L::gather(a.tau, particle * (D * D) + (c * D + d));
-  } else {
-    alignas(32) T tau_lanes[D * D][N];
-    for (int l = 0; l < N; ++l) {
-      const Mat<T, D> t = l < count ? stress_at(ps[l]) : Mat<T, D>::zero();
-      for (int e = 0; e < D * D; ++e) tau_lanes[e][l] = t.m[e / D][e % D];
-    }
-    for (int c = 0; c < D; ++c)
-      for (int d = 0; d < D; ++d) taup.m[c][d] = L(LaneRegs<T>::load(tau_lanes[c * D + d]));
-  }
+  const Mat<L, D> taup = stress_of(particle, ps, count);
   const L m = L::gather(a.m, particle);
   const Mat<L, D> A = affine_momentum(m, L::gather(a.vol, particle), Cp, taup, L(dt), L(dinv));
   for (int c = 0; c < D; ++c) mv[c] = m * vp[c];
@@ -190,8 +187,8 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
   });
   alignas(32) int32_t first[N];
   for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
-  scatter_lanes(grid_mass, first, offset, mass, count);
-  scatter_lanes(grid_mom, first, offset, mom, count);
+  scatter_lanes<BSpline<Order>::kWidth>(grid_mass, first, offset, mass, count);
+  scatter_lanes<BSpline<Order>::kWidth>(grid_mom, first, offset, mom, count);
   if (keep != nullptr)
     for (int l = 0; l < count; ++l) st.store_lane(l, keep[ps[l]]);
 }
@@ -253,7 +250,7 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
       const L xn = xp[c] + dt * vp[c];
       const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
       const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
-      gx_dir[c] = where((xn < lo) | (xn > hi), L(T(0)), gxn);
+      gx_dir[c] = mpm_select((xn < lo) | (xn > hi), L(T(0)), gxn);
     }
     gvp[c] = L::gather(a.grad_v_new, particle * D + c) + dt * gx_dir[c];
   }
@@ -288,7 +285,7 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
 
   alignas(32) int32_t first[N];
   for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
-  scatter_lanes(a.grad_grid_v, first, offset, grad_grid, count);
+  scatter_lanes<BSpline<Order>::kWidth>(a.grad_grid_v, first, offset, grad_grid, count);
   alignas(32) T out[D + D * D][N];
   for (int c = 0; c < D; ++c) {
     grad_x[c].store(out[c]);
@@ -325,7 +322,8 @@ struct P2GVjpLaneArgs {
 };
 
 // Particles block * N .. block * N + N - 1, as the scalar pass computes them (p2g_particle_vjp and the chain through
-// A = m C - dt V D^-1 tau); dL/dtau of each particle goes to on_grad_tau(p, grad_tau), in particle order.
+// A = m C - dt V D^-1 tau); their dL/dtau goes to on_grad_tau(particle, p0, valid, grad_tau) (lane l: particle
+// p0 + l, for l < valid), after the other gradients are written.
 template <typename T, int D, int Order, typename OnGradTau>
 void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<T, D>& g, T dt, T dinv,
                    const OnGradTau& on_grad_tau) {
@@ -393,33 +391,35 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   const L grad_vol = -dt * dinv * frobenius_dot(grad_A, taup);
 
   // Lanes to the outputs, one particle at a time (see g2p_advect_block).
-  constexpr int K = 2 * D + 2 * D * D + 2;
+  constexpr int K = 2 * D + D * D + 2;
   alignas(32) T out[K][N];
   for (int c = 0; c < D; ++c) {
     grad_x[c].store(out[c]);
     grad_v[c].store(out[D + c]);
-    for (int d = 0; d < D; ++d) {
-      grad_C.m[c][d].store(out[2 * D + c * D + d]);
-      grad_tau.m[c][d].store(out[2 * D + D * D + c * D + d]);
-    }
+    for (int d = 0; d < D; ++d) grad_C.m[c][d].store(out[2 * D + c * D + d]);
   }
   grad_mass.store(out[K - 2]);
   grad_vol.store(out[K - 1]);
   for (int l = 0; l < valid; ++l) {
     const int64_t p = p0 + l;
-    Mat<T, D> gtau;
     for (int c = 0; c < D; ++c) {
       a.grad_x[p * D + c] += out[c][l];
       a.grad_v[p * D + c] = out[D + c][l];
-      for (int d = 0; d < D; ++d) {
-        a.grad_C[(p * D + c) * D + d] = out[2 * D + c * D + d][l];
-        gtau.m[c][d] = out[2 * D + D * D + c * D + d][l];
-      }
     }
+    for (int e = 0; e < D * D; ++e) a.grad_C[p * D * D + e] = out[2 * D + e][l];
     a.grad_m[p] = out[K - 2][l];
     a.grad_vol[p] = out[K - 1][l];
-    on_grad_tau(p, gtau);
   }
+  on_grad_tau(particle, p0, valid, grad_tau);
+}
+
+// Lane l of a block's matrices, for the scalar code a block falls back to.
+template <typename T, int D>
+Mat<T, D> lane_of(const Mat<Lanes<T>, D>& A, int l) {
+  Mat<T, D> r;
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) r.m[c][d] = A.m[c][d].v[l];
+  return r;
 }
 
 // ------------------------------------------------------------------------------------------ G2P, advect, F update
@@ -476,7 +476,7 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
     if (clamp) {
       const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
       const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
-      xn[c] = where(xn[c] < lo, lo, where(xn[c] > hi, hi, xn[c]));
+      xn[c] = mpm_select(xn[c] < lo, lo, mpm_select(xn[c] > hi, hi, xn[c]));
     }
   }
 

@@ -40,6 +40,18 @@ inline bool mpm_isfinite(float a) { return std::isfinite(a); }
 inline bool mpm_isfinite(double a) { return std::isfinite(a); }
 #endif
 
+// The scalar type of T: T itself here; a block of SIMD lanes (csrc/cpu/lanes.h) names its element type.
+template <typename T>
+struct ScalarOf {
+  using type = T;
+};
+
+// a where c holds, else b: straight-line code that a block of SIMD lanes runs too (lanes.h overloads it for masks).
+template <typename T>
+MPM_HOST_DEVICE T mpm_select(bool c, T a, T b) {
+  return c ? a : b;
+}
+
 template <typename T, int D>
 struct Vec {
   T a[D];

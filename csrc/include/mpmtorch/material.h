@@ -20,8 +20,9 @@ enum MaterialId : int32_t { kFixedCorotated = 0, kNeoHookean = 1, kFluid = 2, kN
 // a scale, det F <= 0). The closest rotation is discontinuous there, so the stress jumps across this set whatever R
 // is chosen; R = I (treated as locally constant in the VJP) keeps the stress and its gradient finite.
 template <typename T>
-MPM_HOST_DEVICE T rotation_singular_eps() {
-  return sizeof(T) == 4 ? T(1e-6) : T(1e-12);
+MPM_HOST_DEVICE typename ScalarOf<T>::type rotation_singular_eps() {
+  using S = typename ScalarOf<T>::type;
+  return sizeof(S) == 4 ? S(1e-6) : S(1e-12);
 }
 
 // 2D closest rotation of F: R = [[c, -s], [s, c]] with (c, s) = (a, b) / r, a = F00 + F11, b = F10 - F01.
@@ -30,13 +31,10 @@ MPM_HOST_DEVICE void closest_rotation_2d(const Mat<T, 2>& F, T& c, T& s, T& r) {
   const T a = F.m[0][0] + F.m[1][1];
   const T b = F.m[1][0] - F.m[0][1];
   r = mpm_sqrt(a * a + b * b);
-  if (r > rotation_singular_eps<T>()) {
-    c = a / r;
-    s = b / r;
-  } else {
-    c = T(1);
-    s = T(0);
-  }
+  // A select, not a branch, so that a block of particles in SIMD lanes (csrc/cpu/lanes.h) runs it too.
+  const auto regular = r > rotation_singular_eps<T>();
+  c = mpm_select(regular, a / r, T(1));
+  s = mpm_select(regular, b / r, T(0));
 }
 
 template <typename T>
@@ -55,19 +53,66 @@ MPM_HOST_DEVICE T det_2d(const Mat<T, 2>& F) {
 }
 
 // Returns false where the material is undefined (neo-Hookean with J <= 0); tau is then left as zero.
+// Fixed-corotated (material 0) in 2D, tau = P F^T, and its VJP: straight-line code (the singular-R case is a select),
+// so the same source runs per particle and on a block of particles in SIMD lanes (csrc/cpu/lanes.h).
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 2> fixed_corotated_stress_2d(const Mat<T, 2>& F, T mu, T lam) {
+  const T J = det_2d(F);
+  T c, s, r;
+  closest_rotation_2d(F, c, s, r);
+  const Mat<T, 2> cof = cofactor_2d(F);
+  Mat<T, 2> P;
+  const T R[2][2] = {{c, -s}, {s, c}};
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R[i][j]) + lam * (J - T(1)) * cof.m[i][j];
+  return matmul_nt(P, F);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void fixed_corotated_stress_2d_vjp(const Mat<T, 2>& F, T mu, T lam, const Mat<T, 2>& G,
+                                                   Mat<T, 2>& grad_F, T& grad_mu, T& grad_lam) {
+  const T J = det_2d(F);
+  const Mat<T, 2> cof = cofactor_2d(F);
+  T c, s, r;
+  closest_rotation_2d(F, c, s, r);
+  Mat<T, 2> P;
+  const T R[2][2] = {{c, -s}, {s, c}};
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R[i][j]) + lam * (J - T(1)) * cof.m[i][j];
+  // tau = P F^T:  dL/dP = G F,  dL/dF (from F^T) = G^T P.
+  const Mat<T, 2> GP = matmul(G, F);
+  grad_F = matmul_tn(G, P);
+  // P = 2 mu (F - R) + lam (J - 1) cof(F)
+  const T gP_cof = frobenius_dot(GP, cof);
+  const Mat<T, 2> cof_GP = cofactor_2d(GP);  // adjoint of the linear map F -> cof(F) is itself
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j)
+      grad_F.m[i][j] += T(2) * mu * GP.m[i][j] + lam * (gP_cof * cof.m[i][j] + (J - T(1)) * cof_GP.m[i][j]);
+  // Through R, where it is defined: R = R(theta), theta = atan2(b, a): dR/dtheta = [[-s, -c], [c, -s]],
+  // dtheta = (a db - b da) / r^2. (Where it is not, R = I is locally constant: the select keeps grad_F as it is.)
+  const auto regular = r > rotation_singular_eps<T>();
+  const T g_theta = T(-2) * mu * (GP.m[0][0] * (-s) + GP.m[0][1] * (-c) + GP.m[1][0] * c + GP.m[1][1] * (-s));
+  const T a = F.m[0][0] + F.m[1][1];
+  const T b = F.m[1][0] - F.m[0][1];
+  const T ga = -g_theta * b / (r * r);
+  const T gb = g_theta * a / (r * r);
+  grad_F.m[0][0] = mpm_select(regular, grad_F.m[0][0] + ga, grad_F.m[0][0]);
+  grad_F.m[1][1] = mpm_select(regular, grad_F.m[1][1] + ga, grad_F.m[1][1]);
+  grad_F.m[1][0] = mpm_select(regular, grad_F.m[1][0] + gb, grad_F.m[1][0]);
+  grad_F.m[0][1] = mpm_select(regular, grad_F.m[0][1] - gb, grad_F.m[0][1]);
+  Mat<T, 2> FmR;
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j) FmR.m[i][j] = T(2) * (F.m[i][j] - R[i][j]);
+  grad_mu = frobenius_dot(GP, FmR);
+  grad_lam = (J - T(1)) * gP_cof;
+}
+
 template <typename T>
 MPM_HOST_DEVICE bool kirchhoff_stress_2d(int32_t material, const Mat<T, 2>& F, T mu, T lam, Mat<T, 2>& tau) {
   const T J = det_2d(F);
   tau = Mat<T, 2>::zero();
   if (material == kFixedCorotated) {
-    T c, s, r;
-    closest_rotation_2d(F, c, s, r);
-    const Mat<T, 2> cof = cofactor_2d(F);
-    Mat<T, 2> P;
-    const T R[2][2] = {{c, -s}, {s, c}};
-    for (int i = 0; i < 2; ++i)
-      for (int j = 0; j < 2; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R[i][j]) + lam * (J - T(1)) * cof.m[i][j];
-    tau = matmul_nt(P, F);
+    tau = fixed_corotated_stress_2d(F, mu, lam);
     return true;
   }
   if (material == kNeoHookean) {
@@ -97,38 +142,7 @@ MPM_HOST_DEVICE void kirchhoff_stress_2d_vjp(int32_t material, const Mat<T, 2>& 
   const T J = det_2d(F);
   const Mat<T, 2> cof = cofactor_2d(F);
   if (material == kFixedCorotated) {
-    T c, s, r;
-    closest_rotation_2d(F, c, s, r);
-    Mat<T, 2> P;
-    const T R[2][2] = {{c, -s}, {s, c}};
-    for (int i = 0; i < 2; ++i)
-      for (int j = 0; j < 2; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R[i][j]) + lam * (J - T(1)) * cof.m[i][j];
-    // tau = P F^T:  dL/dP = G F,  dL/dF (from F^T) = G^T P.
-    const Mat<T, 2> GP = matmul(G, F);
-    grad_F = matmul_tn(G, P);
-    // P = 2 mu (F - R) + lam (J - 1) cof(F)
-    const T gP_cof = frobenius_dot(GP, cof);
-    const Mat<T, 2> cof_GP = cofactor_2d(GP);  // adjoint of the linear map F -> cof(F) is itself
-    for (int i = 0; i < 2; ++i)
-      for (int j = 0; j < 2; ++j)
-        grad_F.m[i][j] += T(2) * mu * GP.m[i][j] + lam * (gP_cof * cof.m[i][j] + (J - T(1)) * cof_GP.m[i][j]);
-    if (r > rotation_singular_eps<T>()) {
-      // R = R(theta), theta = atan2(b, a): dR/dtheta = [[-s, -c], [c, -s]], dtheta = (a db - b da) / r^2.
-      const T g_theta = T(-2) * mu * (GP.m[0][0] * (-s) + GP.m[0][1] * (-c) + GP.m[1][0] * c + GP.m[1][1] * (-s));
-      const T a = F.m[0][0] + F.m[1][1];
-      const T b = F.m[1][0] - F.m[0][1];
-      const T ga = -g_theta * b / (r * r);
-      const T gb = g_theta * a / (r * r);
-      grad_F.m[0][0] += ga;
-      grad_F.m[1][1] += ga;
-      grad_F.m[1][0] += gb;
-      grad_F.m[0][1] -= gb;
-    }
-    Mat<T, 2> FmR;
-    for (int i = 0; i < 2; ++i)
-      for (int j = 0; j < 2; ++j) FmR.m[i][j] = T(2) * (F.m[i][j] - R[i][j]);
-    grad_mu = frobenius_dot(GP, FmR);
-    grad_lam = (J - T(1)) * gP_cof;
+    fixed_corotated_stress_2d_vjp(F, mu, lam, G, grad_F, grad_mu, grad_lam);
     return;
   }
   if (material == kNeoHookean) {
