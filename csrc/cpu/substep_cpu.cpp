@@ -334,7 +334,8 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
       return;
     }
     // dL/dF gets the stress's pull-back added to the F-update's (stored by the pass above), in the order autograd
-    // adds the stress op's and the substep op's dL/dF: the same bits as the two ops.
+    // adds the stress op's and the substep op's dL/dF: the same bits as the two ops at the baseline level (the lanes
+    // below evaluate a fixed-corotated block's stress with other FMA contractions: equal to rounding).
     Mat<T, D> grad_F_stress;
     kirchhoff_stress_vjp<T>(elastic->material[p], Mat<T, D>::load(F + p * D * D), elastic->mu[p], elastic->lam[p],
                             grad_tau, grad_F_stress, elastic_grads.mu[p], elastic_grads.lam[p]);
