@@ -16,8 +16,9 @@ Environment:
                            avx512 is not in the default: it measured no faster than avx2 on these scalar-per-particle
                            kernels (README, CPU kernel levels) and each level adds a full compile of csrc/cpu
   MPMTORCH_NATIVE=1        shorthand for MPMTORCH_CPU_LEVELS=native: kernels for this CPU only (-march=native)
-  MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off: all levels then give the same bits on the
-                           same input, 9-14% slower than the default avx2 level (README, CPU kernel levels)
+  MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off and without the SIMD lanes
+                           (csrc/cpu/lanes.h): all levels then give the same bits on the same input, running the
+                           scalar loops (the baseline level is ~2x slower than avx2: README, CPU kernel levels)
   MPMTORCH_SDIST=1         set by the build backend for sdists: metadata and sources only, no torch needed
 
 CPU kernels. _C (the op schema, the autograd, the CUDA kernels) is built for the compiler's baseline target. The CPU
