@@ -65,6 +65,12 @@ struct LaneIndex {
     for (int l = 0; l < N; ++l) r.i[l] = int32_t(first + l < last ? first + l : last);
     return r;
   }
+  // ps[0..count) (1 <= count <= N), the last one repeated in the lanes past count
+  static LaneIndex of(const int64_t* ps, int count) {
+    LaneIndex r;
+    for (int l = 0; l < N; ++l) r.i[l] = int32_t(ps[l < count ? l : count - 1]);
+    return r;
+  }
   friend LaneIndex operator+(LaneIndex a, int32_t b) { return {a.i + b}; }
   friend LaneIndex operator*(LaneIndex a, int32_t b) { return {a.i * b}; }
   friend LaneIndex operator+(LaneIndex a, LaneIndex b) { return {a.i + b.i}; }
@@ -104,6 +110,21 @@ struct Lanes {
   friend LaneMask<T> operator>(Lanes a, Lanes b) { return {a.v > b.v}; }
   friend LaneMask<T> operator==(Lanes a, Lanes b) { return {a.v == b.v}; }
 };
+
+// Row `particle` of an [n, D] / [n, D, D] array, per lane.
+template <int D, typename T>
+MPM_HOST_DEVICE Vec<Lanes<T>, D> gather_vec(const T* a, LaneIndex<T> particle) {
+  Vec<Lanes<T>, D> r;
+  for (int c = 0; c < D; ++c) r[c] = Lanes<T>::gather(a, particle * D + c);
+  return r;
+}
+template <int D, typename T>
+MPM_HOST_DEVICE Mat<Lanes<T>, D> gather_mat(const T* a, LaneIndex<T> particle) {
+  Mat<Lanes<T>, D> r;
+  for (int c = 0; c < D; ++c)
+    for (int d = 0; d < D; ++d) r.m[c][d] = Lanes<T>::gather(a, particle * (D * D) + (c * D + d));
+  return r;
+}
 
 template <typename T>
 struct ScalarOf<Lanes<T>> {

@@ -110,17 +110,11 @@ struct StressSource {
   Mat<Lanes<T>, D> lanes(const LaneIndex<T>& particle, const int64_t* ps, int count) const {
     using L = Lanes<T>;
     Mat<L, D> t;
-    if (elastic == nullptr) {
-      for (int a = 0; a < D; ++a)
-        for (int b = 0; b < D; ++b) t.m[a][b] = L::gather(tau, particle * (D * D) + (a * D + b));
-      return t;
-    }
+    if (elastic == nullptr) return gather_mat<D>(tau, particle);
     if constexpr (D == 2) {
       if (all_fixed_corotated(elastic->material, ps, count)) {
-        Mat<L, 2> Fp;
-        for (int a = 0; a < 2; ++a)
-          for (int b = 0; b < 2; ++b) Fp.m[a][b] = L::gather(F, particle * 4 + (a * 2 + b));
-        t = fixed_corotated_stress_2d(Fp, L::gather(elastic->mu, particle), L::gather(elastic->lam, particle));
+        t = fixed_corotated_stress_2d(gather_mat<2>(F, particle), L::gather(elastic->mu, particle),
+                                      L::gather(elastic->lam, particle));
         if (keep != nullptr)
           for (int l = 0; l < count; ++l)
             for (int e = 0; e < 4; ++e) keep[ps[l] * 4 + e] = t.m[e / 2][e % 2].v[l];
@@ -356,12 +350,10 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
         int64_t ps[L::N];
         for (int l = 0; l < valid; ++l) ps[l] = p0 + l;
         if (elastic != nullptr && all_fixed_corotated(elastic->material, ps, valid)) {
-          Mat<L, 2> Fp, grad_F_stress;
-          for (int a = 0; a < 2; ++a)
-            for (int b = 0; b < 2; ++b) Fp.m[a][b] = L::gather(F, particle * 4 + (a * 2 + b));
+          Mat<L, 2> grad_F_stress;
           L grad_mu, grad_lam;
-          fixed_corotated_stress_2d_vjp(Fp, L::gather(elastic->mu, particle), L::gather(elastic->lam, particle),
-                                        grad_tau, grad_F_stress, grad_mu, grad_lam);
+          fixed_corotated_stress_2d_vjp(gather_mat<2>(F, particle), L::gather(elastic->mu, particle),
+                                        L::gather(elastic->lam, particle), grad_tau, grad_F_stress, grad_mu, grad_lam);
           for (int l = 0; l < valid; ++l) {
             const int64_t p = p0 + l;
             for (int e = 0; e < 4; ++e) gF[p * 4 + e] += grad_F_stress.m[e / 2][e % 2].v[l];

@@ -28,6 +28,24 @@ bool lanes_fit(int64_t n, int64_t nodes) {
   return n * D * D < INT32_MAX && nodes * D < INT32_MAX;
 }
 
+// advect_position's clamp box for a block: per lane, axis 0's bounds are shifted to the particle's own tile (x, the
+// step's input positions, picks it).
+template <typename T, int D, int Order>
+struct LaneClampBox {
+  Lanes<T> lo[D], hi[D];
+  LaneClampBox(const ClampBox<T, D, Order>& box, const Vec<Lanes<T>, D>& x) {
+    using L = Lanes<T>;
+    const L shift0 =
+        box.tile_width > T(0) ? mpm_floor((x[0] - box.origin0) / box.tile_width) * box.tile_width : L(T(0));
+    for (int c = 0; c < D; ++c) {
+      lo[c] = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
+      hi[c] = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
+    }
+  }
+  // where x' lies outside the box (the clamp acts there)
+  LaneMask<T> outside(const Lanes<T>& xn, int c) const { return (xn < lo[c]) | (xn > hi[c]); }
+};
+
 // A block's stencils (Stencil::build per lane, without its bounds test: stencil_base_rows checked every particle
 // before the passes run).
 template <typename T, int D, int Order>
@@ -160,17 +178,11 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
   using Index = LaneIndex<T>;
   constexpr int N = L::N;
   constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;  // nodes per stencil
-  Index particle;
-  for (int l = 0; l < N; ++l) particle.i[l] = int32_t(ps[l < count ? l : count - 1]);
-
-  Vec<L, D> xp, vp, mv;
-  Mat<L, D> Cp;
-  for (int c = 0; c < D; ++c) {
-    xp[c] = L::gather(a.x, particle * D + c);
-    vp[c] = L::gather(a.v, particle * D + c);
-    for (int d = 0; d < D; ++d) Cp.m[c][d] = L::gather(a.C, particle * (D * D) + (c * D + d));
-  }
+  const Index particle = Index::of(ps, count);
+  const Vec<L, D> xp = gather_vec<D>(a.x, particle), vp = gather_vec<D>(a.v, particle);
+  const Mat<L, D> Cp = gather_mat<D>(a.C, particle);
   const Mat<L, D> taup = stress_of(particle, ps, count);
+  Vec<L, D> mv;
   const L m = L::gather(a.m, particle);
   const Mat<L, D> A = affine_momentum(m, L::gather(a.vol, particle), Cp, taup, L(dt), L(dinv));
   for (int c = 0; c < D; ++c) mv[c] = m * vp[c];
@@ -223,37 +235,18 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
   using Index = LaneIndex<T>;
   constexpr int N = L::N;
   constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;
-  Index particle;
-  for (int l = 0; l < N; ++l) particle.i[l] = int32_t(ps[l < count ? l : count - 1]);
-
-  Vec<L, D> xp, vp, gx_dir, gvp;
-  Mat<L, D> Cp, Fp, gCp, gFn;
-  for (int c = 0; c < D; ++c) {
-    xp[c] = L::gather(a.x, particle * D + c);
-    vp[c] = L::gather(a.v_new, particle * D + c);
-    for (int d = 0; d < D; ++d) {
-      const Index e = particle * (D * D) + (c * D + d);
-      Cp.m[c][d] = L::gather(a.C_new, e);
-      Fp.m[c][d] = L::gather(a.F, e);
-      gCp.m[c][d] = L::gather(a.grad_C_new, e);
-      gFn.m[c][d] = L::gather(a.grad_F_new, e);
-    }
-  }
+  const Index particle = Index::of(ps, count);
+  const Vec<L, D> xp = gather_vec<D>(a.x, particle), vp = gather_vec<D>(a.v_new, particle);
+  const Mat<L, D> Cp = gather_mat<D>(a.C_new, particle), Fp = gather_mat<D>(a.F, particle);
+  const Mat<L, D> gFn = gather_mat<D>(a.grad_F_new, particle);
+  Mat<L, D> gCp = gather_mat<D>(a.grad_C_new, particle);
   // dL/dx' reaches x and v' only where the clamp of advect_position was not active.
-  const L shift0 = clamp && box.tile_width > T(0)
-                       ? mpm_floor((xp[0] - box.origin0) / box.tile_width) * box.tile_width
-                       : L(T(0));
-  for (int c = 0; c < D; ++c) {
-    const L gxn = L::gather(a.grad_x_new, particle * D + c);
-    gx_dir[c] = gxn;
-    if (clamp) {
-      const L xn = xp[c] + dt * vp[c];
-      const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
-      const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
-      gx_dir[c] = mpm_select((xn < lo) | (xn > hi), L(T(0)), gxn);
-    }
-    gvp[c] = L::gather(a.grad_v_new, particle * D + c) + dt * gx_dir[c];
+  Vec<L, D> gx_dir = gather_vec<D>(a.grad_x_new, particle), gvp = gather_vec<D>(a.grad_v_new, particle);
+  if (clamp) {
+    const LaneClampBox<T, D, Order> lanes_box(box, xp);
+    for (int c = 0; c < D; ++c) gx_dir[c] = mpm_select(lanes_box.outside(xp[c] + dt * vp[c], c), L(T(0)), gx_dir[c]);
   }
+  for (int c = 0; c < D; ++c) gvp[c] += dt * gx_dir[c];
   Mat<L, D> grad_F;
   update_deformation_vjp(Fp, Cp, L(dt), gFn, gCp, grad_F);
 
@@ -334,16 +327,9 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   const int valid = int(std::min<int64_t>(N, a.n - p0));
   const Index particle = Index::iota(p0, a.n - 1);
 
-  Vec<L, D> xp, vp, mv;
-  Mat<L, D> Cp, taup;
-  for (int c = 0; c < D; ++c) {
-    xp[c] = L::gather(a.x, particle * D + c);
-    vp[c] = L::gather(a.v, particle * D + c);
-    for (int d = 0; d < D; ++d) {
-      Cp.m[c][d] = L::gather(a.C, particle * (D * D) + (c * D + d));
-      taup.m[c][d] = L::gather(a.tau, particle * (D * D) + (c * D + d));
-    }
-  }
+  const Vec<L, D> xp = gather_vec<D>(a.x, particle), vp = gather_vec<D>(a.v, particle);
+  const Mat<L, D> Cp = gather_mat<D>(a.C, particle), taup = gather_mat<D>(a.tau, particle);
+  Vec<L, D> mv;
   const L m = L::gather(a.m, particle);
   const L vol = L::gather(a.vol, particle);
   const Mat<L, D> A = affine_momentum(m, vol, Cp, taup, L(dt), L(dinv));
@@ -449,8 +435,7 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
   const int valid = int(std::min<int64_t>(N, a.n - p0));
   const Index particle = Index::iota(p0, a.n - 1);
 
-  Vec<L, D> xp;
-  for (int c = 0; c < D; ++c) xp[c] = L::gather(a.x, particle * D + c);
+  const Vec<L, D> xp = gather_vec<D>(a.x, particle);
   const LaneStencil<T, D, Order> st(xp, g);
   const Index first = st.first * D;
   Vec<L, D> vp = Vec<L, D>::zero();
@@ -468,22 +453,14 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
 
   // advect_position, with the clamp as selects
   Vec<L, D> xn;
-  const L shift0 = clamp && box.tile_width > T(0)
-                       ? mpm_floor((xp[0] - box.origin0) / box.tile_width) * box.tile_width
-                       : L(T(0));
-  for (int c = 0; c < D; ++c) {
-    xn[c] = xp[c] + dt * vp[c];
-    if (clamp) {
-      const L lo = c == 0 ? box.lo[0] + shift0 : L(box.lo[c]);
-      const L hi = c == 0 ? box.hi[0] + shift0 : L(box.hi[c]);
-      xn[c] = mpm_select(xn[c] < lo, lo, mpm_select(xn[c] > hi, hi, xn[c]));
-    }
+  for (int c = 0; c < D; ++c) xn[c] = xp[c] + dt * vp[c];
+  if (clamp) {
+    const LaneClampBox<T, D, Order> lanes_box(box, xp);
+    for (int c = 0; c < D; ++c)
+      xn[c] = mpm_select(xn[c] < lanes_box.lo[c], lanes_box.lo[c],
+                         mpm_select(xn[c] > lanes_box.hi[c], lanes_box.hi[c], xn[c]));
   }
-
-  Mat<L, D> Fp;
-  for (int c = 0; c < D; ++c)
-    for (int d = 0; d < D; ++d) Fp.m[c][d] = L::gather(a.F, particle * (D * D) + (c * D + d));
-  Fp = update_deformation(Fp, Cp, L(dt));
+  const Mat<L, D> Fp = update_deformation(gather_mat<D>(a.F, particle), Cp, L(dt));
 
   const int bad = ~(finite(vp) & finite(Cp) & finite(Fp)).bits() & ((1 << valid) - 1);
   if (bad != 0) record_first(first_bad, p0 + __builtin_ctz(unsigned(bad)));
