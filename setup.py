@@ -13,8 +13,8 @@ Environment:
   MPMTORCH_DEBUG=1         -O0 -g
   MPMTORCH_CPU_LEVELS=...  the instruction-set levels to build CPU kernel libraries for, comma-separated, from
                            baseline, avx2, avx512, native (default on x86-64: baseline,avx2; elsewhere baseline).
-                           avx512 is not in the default: it measured no faster than avx2 on these scalar-per-particle
-                           kernels (README, CPU kernel levels) and each level adds a full compile of csrc/cpu
+                           avx512 is not in the default: its 512-bit lanes gain only in float64 (1.05-1.20x over
+                           avx2: README, CPU kernel levels) and each level adds a full compile of csrc/cpu
   MPMTORCH_NATIVE=1        shorthand for MPMTORCH_CPU_LEVELS=native: kernels for this CPU only (-march=native)
   MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off and without the SIMD lanes
                            (csrc/cpu/lanes.h): all levels then give the same bits on the same input, running the

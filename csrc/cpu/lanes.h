@@ -1,5 +1,5 @@
 // SIMD lanes for the CPU kernels: one value per particle of a block of 8 (float) or 4 (double) particles, in one
-// AVX2 register. Lanes<T> has the arithmetic of a scalar T, so the shared device templates written as straight-line
+// AVX2 register (16 / 8 in an AVX-512 register where the level targets AVX-512: avx512, native on such a CPU). Lanes<T> has the arithmetic of a scalar T, so the shared device templates written as straight-line
 // code (Vec, Mat, matmul, update_deformation, BSpline<Order>::weights, the 2D fixed-corotated stress and its VJP)
 // compile for a whole block as they are; what needs lanes of its own (gathers, floor, sqrt, comparisons and
 // mpm_select) is here.
@@ -23,6 +23,37 @@ namespace mpmtorch {
 
 template <typename T>
 struct LaneRegs;
+#if defined(__AVX512F__) && defined(__AVX512DQ__)
+// The avx512 / native levels on CPUs with AVX-512: 16 floats or 8 doubles per register.
+template <>
+struct LaneRegs<float> {
+  static constexpr int kWidth = 16;
+  using Value = __m512;
+  using Mask = int32_t __attribute__((vector_size(64)));
+  using Index = int32_t __attribute__((vector_size(64)));
+  static Value set1(float s) { return _mm512_set1_ps(s); }
+  static Value floor(Value a) { return _mm512_roundscale_ps(a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC); }
+  static Value sqrt(Value a) { return _mm512_sqrt_ps(a); }
+  static Value gather(const float* base, Index i) { return _mm512_i32gather_ps((__m512i)i, base, 4); }
+  static int bits(Mask m) { return int(_mm512_movepi32_mask((__m512i)m)); }
+  static Value load(const float* p) { return _mm512_loadu_ps(p); }
+  static void store(float* p, Value a) { _mm512_storeu_ps(p, a); }
+};
+template <>
+struct LaneRegs<double> {
+  static constexpr int kWidth = 8;
+  using Value = __m512d;
+  using Mask = int64_t __attribute__((vector_size(64)));
+  using Index = int32_t __attribute__((vector_size(32)));
+  static Value set1(double s) { return _mm512_set1_pd(s); }
+  static Value floor(Value a) { return _mm512_roundscale_pd(a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC); }
+  static Value sqrt(Value a) { return _mm512_sqrt_pd(a); }
+  static Value gather(const double* base, Index i) { return _mm512_i32gather_pd((__m256i)i, base, 8); }
+  static int bits(Mask m) { return int(_mm512_movepi64_mask((__m512i)m)); }
+  static Value load(const double* p) { return _mm512_loadu_pd(p); }
+  static void store(double* p, Value a) { _mm512_storeu_pd(p, a); }
+};
+#else
 template <>
 struct LaneRegs<float> {
   static constexpr int kWidth = 8;
@@ -51,6 +82,7 @@ struct LaneRegs<double> {
   static Value load(const double* p) { return _mm256_loadu_pd(p); }
   static void store(double* p, Value a) { _mm256_storeu_pd(p, a); }
 };
+#endif
 
 // int32 per lane: the flat indices a gather reads. Callers keep them below 2^31 (lanes_fit).
 template <typename T>

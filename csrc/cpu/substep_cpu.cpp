@@ -121,7 +121,7 @@ struct StressSource {
         return t;
       }
     }
-    alignas(32) T lane_values[D * D][L::N];
+    alignas(64) T lane_values[D * D][L::N];
     for (int l = 0; l < L::N; ++l) {
       const Mat<T, D> one = l < count ? at(ps[l]) : Mat<T, D>::zero();
       for (int e = 0; e < D * D; ++e) lane_values[e][l] = one.m[e / D][e % D];

@@ -188,8 +188,8 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
   for (int c = 0; c < D; ++c) mv[c] = m * vp[c];
 
   const LaneStencil<T, D, Order> st(xp, g);
-  alignas(32) T mass[K][1][N];  // per node: w m
-  alignas(32) T mom[K][D][N];   // w (m v + A dpos)
+  alignas(64) T mass[K][1][N];  // per node: w m
+  alignas(64) T mom[K][D][N];   // w (m v + A dpos)
   int32_t offset[K];
   st.for_each_node(g, [&](int k, int32_t off, const L& weight, const Vec<L, D>& dpos) {
     offset[k] = off;
@@ -197,7 +197,7 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
     const Vec<L, D> momentum = affine_at(mv, A, dpos);
     for (int c = 0; c < D; ++c) (weight * momentum[c]).store(mom[k][c]);
   });
-  alignas(32) int32_t first[N];
+  alignas(64) int32_t first[N];
   for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
   scatter_lanes<BSpline<Order>::kWidth>(grid_mass, first, offset, mass, count);
   scatter_lanes<BSpline<Order>::kWidth>(grid_mom, first, offset, mom, count);
@@ -256,7 +256,7 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
   for (int c = 0; c < D; ++c)
     for (int d = 0; d < D; ++d) grad_C_dinv.m[c][d] = dinv * gCp.m[c][d];
   Vec<L, D> grad_x = Vec<L, D>::zero(), sum_wv = Vec<L, D>::zero();
-  alignas(32) T grad_grid[K][D][N];  // per node: w (gv + D^-1 gC dpos)
+  alignas(64) T grad_grid[K][D][N];  // per node: w (gv + D^-1 gC dpos)
   int32_t offset[K];
   st.template for_each_node<true>(
       g, [&](int k, int32_t off, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
@@ -276,10 +276,10 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
   const Vec<L, D> gCtv = matvec_t(grad_C_dinv, sum_wv);
   for (int c = 0; c < D; ++c) grad_x[c] = gx_dir[c] + (grad_x[c] - gCtv[c]);
 
-  alignas(32) int32_t first[N];
+  alignas(64) int32_t first[N];
   for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
   scatter_lanes<BSpline<Order>::kWidth>(a.grad_grid_v, first, offset, grad_grid, count);
-  alignas(32) T out[D + D * D][N];
+  alignas(64) T out[D + D * D][N];
   for (int c = 0; c < D; ++c) {
     grad_x[c].store(out[c]);
     for (int d = 0; d < D; ++d) grad_F.m[c][d].store(out[D + c * D + d]);
@@ -378,7 +378,7 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
 
   // Lanes to the outputs, one particle at a time (see g2p_advect_block).
   constexpr int K = 2 * D + D * D + 2;
-  alignas(32) T out[K][N];
+  alignas(64) T out[K][N];
   for (int c = 0; c < D; ++c) {
     grad_x[c].store(out[c]);
     grad_v[c].store(out[D + c]);
@@ -467,7 +467,7 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
 
   // Lanes to the [n, D] / [n, D, D] outputs: through a block-sized buffer, one particle's values at a time.
   constexpr int K = 2 * D + 2 * D * D;
-  alignas(32) T out[K][N];
+  alignas(64) T out[K][N];
   for (int c = 0; c < D; ++c) {
     xn[c].store(out[c]);
     vp[c].store(out[D + c]);
