@@ -153,13 +153,15 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
   zero_nodes(grid_mom, nodes, D);
   const T dinv = inertia_inv<T, D, Order>(g);
 #if defined(MPMTORCH_CPU_LANES)
-  if (lanes_fit<T, D>(s.n, g.num_nodes())) {
+  // The lanes keep no stencils (the lane passes after this build theirs again): a caller that wants them gets the
+  // scalar loop.
+  if (lanes_fit<T, D>(s.n, g.num_nodes()) && keep_stencils == nullptr) {
     const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol};
     const auto stress_of = [&](const LaneIndex<T>& particle, const int64_t* ps, int count) {
       return stress.lanes(particle, ps, count);
     };
     schedule.for_each_block<Lanes<T>::N>([&](const int64_t* ps, int count) {
-      p2g_block<T, D, Order>(ps, count, lanes, stress_of, g, dt, dinv, grid_mass, grid_mom, keep_stencils);
+      p2g_block<T, D, Order>(ps, count, lanes, stress_of, g, dt, dinv, grid_mass, grid_mom);
     });
   } else  // NOLINT(readability/braces): the scalar loop below is the other branch
 #endif

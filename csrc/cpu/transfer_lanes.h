@@ -1,10 +1,11 @@
 // The CPU substep's per-particle passes over blocks of particles in SIMD lanes (lanes.h): P2G with the affine momentum,
-// and the forward's last pass (G2P, advection, F update). Per lane, the arithmetic of Stencil::build, p2g_particle,
-// g2p_particle, advect_position and update_deformation (mpmtorch/bspline.h, transfer.h, advect.h), most of it by
-// instantiating those templates for Lanes<T>. G2P's grid reads are real AVX2 gathers (vgatherdps), which GCC does not
-// emit for the scalar loop vectorized by `omp simd` (README, Speed); P2G computes its node contributions in lanes and
-// adds them to the grid one particle at a time, in the block's order, so each node receives its sums in the strip
-// schedule's order as in the scalar loop. The scalar loops stay the path of the baseline level.
+// the forward's last pass (G2P, advection, F update), and the backward's G2P VJP and P2G VJP. Per lane, the arithmetic
+// of Stencil::build, p2g_particle, g2p_particle, advect_position, update_deformation and their VJPs
+// (mpmtorch/bspline.h, transfer.h, advect.h), much of it by instantiating those templates for Lanes<T>. The grid reads
+// are real AVX2 / AVX-512 gathers (vgatherdps), which GCC does not emit for the scalar loop vectorized by `omp simd`
+// (README, Speed). The scatters (P2G, G2P VJP) compute a block's node contributions in lanes and add them to the grid
+// one particle at a time, in the block's order, so each node receives its sums in the strip schedule's order as in
+// the scalar loop. The scalar loops stay the path of the baseline level.
 #pragma once
 
 #include "lanes.h"
@@ -53,8 +54,7 @@ struct LaneStencil {
   using L = Lanes<T>;
   using Index = LaneIndex<T>;
   static constexpr int W = BSpline<Order>::kWidth;
-  Index base[D];  // first node per axis
-  Index first;    // flat index of the first node
+  Index first;  // flat index of the first node
   L f[D], w[D][W], dw[D][W], dpos_axis[D][W];
 
   LaneStencil(const Vec<L, D>& x, const GridSpec<T, D>& g) {
@@ -65,8 +65,7 @@ struct LaneStencil {
       f[a] = xi - b;
       BSpline<Order>::weights(f[a], w[a], dw[a]);
       for (int i = 0; i < W; ++i) dpos_axis[a][i] = (T(i) - f[a]) * g.dx;
-      base[a] = whole_to_index(b);
-      first = first * int32_t(g.res[a]) + base[a];
+      first = first * int32_t(g.res[a]) + whole_to_index(b);
     }
   }
 
@@ -120,18 +119,6 @@ struct LaneStencil {
       }
     }
   }
-
-  // Lane l as the scalar Stencil the backward's later passes read.
-  void store_lane(int l, Stencil<T, D, Order>& s) const {
-    for (int a = 0; a < D; ++a) {
-      s.base[a] = base[a].i[l];
-      s.f[a] = f[a].v[l];
-      for (int i = 0; i < W; ++i) {
-        s.w[a][i] = w[a][i].v[l];
-        s.dw[a][i] = dw[a][i].v[l];
-      }
-    }
-  }
 };
 
 // Adds a block's node contributions to a grid of C values per node: contrib[k][c][l] to grid[(first[l] + offset[k]) * C
@@ -170,10 +157,10 @@ struct P2GLaneArgs {
 
 // Scatters the `count` (1..N) particles ps[0..count) into grid_mass [nodes] and grid_mom [nodes, D], in that order.
 // Their Kirchhoff stress is stress_of(particle, ps, count), a Mat<Lanes<T>, D> (`particle`: ps as lane indices, the
-// lanes past count repeating the last one); `keep`, where given, receives each particle's stencil at keep[p].
+// lanes past count repeating the last one).
 template <typename T, int D, int Order, typename StressOf>
 void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const StressOf& stress_of,
-               const GridSpec<T, D>& g, T dt, T dinv, T* grid_mass, T* grid_mom, Stencil<T, D, Order>* keep) {
+               const GridSpec<T, D>& g, T dt, T dinv, T* grid_mass, T* grid_mom) {
   using L = Lanes<T>;
   using Index = LaneIndex<T>;
   constexpr int N = L::N;
@@ -201,8 +188,6 @@ void p2g_block(const int64_t* ps, int count, const P2GLaneArgs<T, D>& a, const S
   for (int l = 0; l < N; ++l) first[l] = st.first.i[l];
   scatter_lanes<BSpline<Order>::kWidth>(grid_mass, first, offset, mass, count);
   scatter_lanes<BSpline<Order>::kWidth>(grid_mom, first, offset, mom, count);
-  if (keep != nullptr)
-    for (int l = 0; l < count; ++l) st.store_lane(l, keep[ps[l]]);
 }
 
 // -------------------------------------------------------------------------------------------------------- G2P VJP
