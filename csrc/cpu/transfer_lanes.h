@@ -14,7 +14,7 @@
 
 #include <algorithm>
 #include <atomic>
-#include <climits>
+#include <cstdint>
 
 #include "cpu_backend.h"
 #include "mpmtorch/advect.h"
