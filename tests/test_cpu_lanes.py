@@ -127,3 +127,64 @@ def test_part_filled_blocks_backward_matches_the_twin(n, dim, order, stress):
     for name in names:
         err = float((got[name] - want[name]).abs().max())
         assert err <= 1e-11 * scale, f"grad_{name} n={n}: max abs error {err:.2e}, largest gradient {scale:.2e}"
+
+
+def _corotated_block_cases(dim: int, dtype: torch.dtype) -> torch.Tensor:
+    """19 deformation gradients (two full float32 blocks and a part-filled one; four full float64 blocks and a
+    part-filled one) that mix, inside each block, the cases the polar decomposition branches on: the rest state,
+    F = 0, rank one and two, an inversion, (nearly) repeated singular values, large stretches, a NaN, and random F."""
+    from test_rotation import random_F, with_singular_values
+    eye = torch.eye(dim, dtype=torch.float64)
+    u = torch.tensor([0.6, 0.8, 0.0][:dim], dtype=torch.float64)
+    special = [eye, torch.zeros(dim, dim, dtype=torch.float64), 0.7 * torch.outer(u, u.flip(0)),
+               torch.diag(torch.tensor([1.0, -1.0, 1.0][:dim], dtype=torch.float64))  # inverted, |sigma| distinct
+               @ with_singular_values((1.3, 1.0, 0.7)[:dim], 1, 2, D=dim)[0],
+               torch.full((dim, dim), math.nan, dtype=torch.float64)]
+    if dim == 3:
+        special += [torch.diag(torch.tensor([1.2, 0.8, 0.0], dtype=torch.float64)),
+                    with_singular_values((1.0, 1.0 + 1e-9, 2.0), 1, 1)[0],
+                    with_singular_values((0.9, 0.9 + 1e-10, 0.9 - 1e-10), 1, 5)[0],
+                    with_singular_values((40.0, 1.0, 0.02), 1, 7)[0]]
+    rnd = random_F(40, 3, D=dim)
+    F = torch.cat([torch.stack(special), rnd[: 19 - len(special)]])
+    perm = torch.randperm(19, generator=torch.Generator().manual_seed(dim))  # the cases spread over the blocks
+    return F[perm].to(dtype).contiguous()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("dim", [2, 3], ids=["2d", "3d"])
+def test_corotated_stress_op_in_lanes_gives_each_particle_its_own_values(dim, dtype):
+    """The stress op and its backward run a block all of fixed-corotated material in lanes, where the 3D polar
+    decomposition's branches (Jacobi rotations, sort, rank-deficient F) are selects and its sweeps run while any lane
+    needs one: each particle's stress and gradients are bit for bit those it gets alone (a block of one), whatever
+    shares its block, a NaN included; and they agree with the twin where R is unique."""
+    F = _corotated_block_cases(dim, dtype)
+    n = F.shape[0]
+    gen = torch.Generator().manual_seed(11)
+    mu = (torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10).to(dtype)
+    lam = (torch.rand(n, generator=gen, dtype=torch.float64) * 50 + 10).to(dtype)
+    material = torch.zeros(n, dtype=torch.int32)
+    G = torch.randn(n, dim, dim, generator=gen, dtype=torch.float64).to(dtype)
+
+    def stress_and_grads(F, mu, lam, material, G, backend="compiled"):
+        leaves = [t.clone().requires_grad_(True) for t in (F, mu, lam)]
+        tau = mpmtorch.kirchhoff_stress(*leaves, material, backend=backend)
+        return (tau.detach(), *torch.autograd.grad((tau * G).sum(), leaves))
+
+    together = stress_and_grads(F, mu, lam, material, G)
+    for p in range(n):
+        alone = stress_and_grads(F[p:p + 1], mu[p:p + 1], lam[p:p + 1], material[p:p + 1], G[p:p + 1])
+        for name, a, b in zip(("tau", "grad_F", "grad_mu", "grad_lam"), together, alone):
+            assert torch.equal(a[p:p + 1], b) or (a[p].isnan().all() and b.isnan().all()), f"{name} of particle {p}"
+    finite = torch.isfinite(F).flatten(1).all(1)
+    F_twin = torch.where(finite[:, None, None], F.double(), torch.eye(dim, dtype=torch.float64))  # LAPACK refuses NaN
+    regular = finite & (torch.linalg.matrix_rank(F_twin) == dim)
+    want = stress_and_grads(F_twin, mu.double(), lam.double(), material, G.double(), backend="reference")
+    scale = {name: float(w[regular].abs().max()) for name, w in zip(("tau", "F", "mu", "lam"), want)}
+    tol = 1e-10 if dtype == torch.float64 else 2e-3
+    for name, a, b in zip(scale, together, want):
+        err = float((a.double() - b)[regular].abs().max())
+        assert err <= tol * scale[name], f"{name}: max abs error {err:.2e} against the twin (largest {scale[name]:.2e})"
+    # tau is unique even where R is not (R F^T is): F = 0 and rank-deficient F included.
+    err = float((together[0].double() - want[0])[finite].abs().max())
+    assert err <= tol * scale["tau"], f"tau of rank-deficient F: max abs error {err:.2e}"

@@ -113,6 +113,7 @@ struct LaneMask {
   typename LaneRegs<T>::Mask m;
   friend LaneMask operator&(LaneMask a, LaneMask b) { return {a.m & b.m}; }
   friend LaneMask operator|(LaneMask a, LaneMask b) { return {a.m | b.m}; }
+  friend LaneMask operator!(LaneMask a) { return {~a.m}; }
   // bit l set where lane l is true
   int bits() const { return LaneRegs<T>::bits(m); }
 };
@@ -141,6 +142,8 @@ struct Lanes {
   friend LaneMask<T> operator<(Lanes a, Lanes b) { return {a.v < b.v}; }
   friend LaneMask<T> operator>(Lanes a, Lanes b) { return {a.v > b.v}; }
   friend LaneMask<T> operator==(Lanes a, Lanes b) { return {a.v == b.v}; }
+  friend LaneMask<T> operator!=(Lanes a, Lanes b) { return {a.v != b.v}; }
+  friend LaneMask<T> operator<=(Lanes a, Lanes b) { return {a.v <= b.v}; }
 };
 
 // Row `particle` of an [n, D] / [n, D, D] array, per lane.
@@ -170,6 +173,17 @@ MPM_HOST_DEVICE Lanes<T> mpm_sqrt(Lanes<T> a) {
 template <typename T>
 MPM_HOST_DEVICE Lanes<T> mpm_select(LaneMask<T> m, Lanes<T> a, Lanes<T> b) {
   return Lanes<T>(m.m ? a.v : b.v);
+}
+// |a|: the sign bit cleared.
+template <typename T>
+MPM_HOST_DEVICE Lanes<T> mpm_abs(Lanes<T> a) {
+  using Bits = typename LaneRegs<T>::Mask;  // the register's bits as integers
+  const Bits sign = (Bits)Lanes<T>(-T(0)).v;
+  return Lanes<T>((typename LaneRegs<T>::Value)((Bits)a.v & ~sign));
+}
+template <typename T>
+MPM_HOST_DEVICE bool mpm_any(LaneMask<T> m) {
+  return m.bits() != 0;
 }
 template <typename T>
 MPM_HOST_DEVICE Lanes<T> mpm_floor(Lanes<T> a) {

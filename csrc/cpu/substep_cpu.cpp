@@ -13,6 +13,7 @@
 
 #include "../glue/substep_ops.h"
 #include "../kernel_args.h"
+#include "stress_lanes.h"
 #include "transfer_lanes.h"
 #include "mpmtorch/advect.h"
 #include "mpmtorch/grid_update.h"
@@ -74,13 +75,6 @@ void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
   });
 }
 
-// Whether the particles ps[0..count) are all of fixed-corotated material (the block's stress then runs in lanes).
-inline bool all_fixed_corotated(const int32_t* material, const int64_t* ps, int count) {
-  bool all = true;
-  for (int l = 0; l < count; ++l) all = all && material[ps[l]] == kFixedCorotated;
-  return all;
-}
-
 // Where a substep's Kirchhoff stress comes from: the stress tensor (substep: ParticleInputs::tau), or the built-in
 // material of F evaluated here (substep_elastic: `elastic`). `keep`, where given, receives each particle's stress (the
 // backward reuses it in the P2G VJP instead of evaluating a 3D polar decomposition twice).
@@ -105,21 +99,19 @@ struct StressSource {
   }
 #if defined(MPMTORCH_CPU_LANES)
   // The stress of a block of particles for the lane passes (transfer_lanes.h; `particle`: ps[0..count) as lanes):
-  // gathered from tau; evaluated in lanes for a 2D block all of fixed-corotated material (the common body); otherwise
+  // gathered from tau; evaluated in lanes for a block all of fixed-corotated material (the common body); otherwise
   // at(p) per particle.
   Mat<Lanes<T>, D> lanes(const LaneIndex<T>& particle, const int64_t* ps, int count) const {
     using L = Lanes<T>;
     Mat<L, D> t;
     if (elastic == nullptr) return gather_mat<D>(tau, particle);
-    if constexpr (D == 2) {
-      if (all_fixed_corotated(elastic->material, ps, count)) {
-        t = fixed_corotated_stress_2d(gather_mat<2>(F, particle), L::gather(elastic->mu, particle),
-                                      L::gather(elastic->lam, particle));
-        if (keep != nullptr)
-          for (int l = 0; l < count; ++l)
-            for (int e = 0; e < 4; ++e) keep[ps[l] * 4 + e] = t.m[e / 2][e % 2].v[l];
-        return t;
-      }
+    if (all_fixed_corotated(elastic->material, ps, count)) {
+      t = fixed_corotated_stress(gather_mat<D>(F, particle), L::gather(elastic->mu, particle),
+                                 L::gather(elastic->lam, particle));
+      if (keep != nullptr)
+        for (int l = 0; l < count; ++l)
+          for (int e = 0; e < D * D; ++e) keep[ps[l] * D * D + e] = t.m[e / D][e % D].v[l];
+      return t;
     }
     alignas(64) T lane_values[D * D][L::N];
     for (int l = 0; l < L::N; ++l) {
@@ -344,26 +336,24 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
     constexpr int64_t N = Lanes<T>::N;
     const P2GVjpLaneArgs<T, D> args{s.n, s.x, s.v, s.C, s.m, s.vol, tau_used, grad_grid_mass, grad_grid_mom,
                                     gx,  gv,  gC,  gm,  gvol};
-    // A 2D block all of fixed-corotated material pulls dL/dtau back through its stress in lanes.
+    // A block all of fixed-corotated material pulls dL/dtau back through its stress in lanes.
     const auto grad_tau_lanes = [&](const LaneIndex<T>& particle, int64_t p0, int valid,
                                     const Mat<Lanes<T>, D>& grad_tau) {
       using L = Lanes<T>;
-      if constexpr (D == 2) {
-        int64_t ps[L::N];
-        for (int l = 0; l < valid; ++l) ps[l] = p0 + l;
-        if (elastic != nullptr && all_fixed_corotated(elastic->material, ps, valid)) {
-          Mat<L, 2> grad_F_stress;
-          L grad_mu, grad_lam;
-          fixed_corotated_stress_2d_vjp(gather_mat<2>(F, particle), L::gather(elastic->mu, particle),
-                                        L::gather(elastic->lam, particle), grad_tau, grad_F_stress, grad_mu, grad_lam);
-          for (int l = 0; l < valid; ++l) {
-            const int64_t p = p0 + l;
-            for (int e = 0; e < 4; ++e) gF[p * 4 + e] += grad_F_stress.m[e / 2][e % 2].v[l];
-            elastic_grads.mu[p] = grad_mu.v[l];
-            elastic_grads.lam[p] = grad_lam.v[l];
-          }
-          return;
+      int64_t ps[L::N];
+      for (int l = 0; l < valid; ++l) ps[l] = p0 + l;
+      if (elastic != nullptr && all_fixed_corotated(elastic->material, ps, valid)) {
+        Mat<L, D> grad_F_stress;
+        L grad_mu, grad_lam;
+        fixed_corotated_stress_vjp(gather_mat<D>(F, particle), L::gather(elastic->mu, particle),
+                                   L::gather(elastic->lam, particle), grad_tau, grad_F_stress, grad_mu, grad_lam);
+        for (int l = 0; l < valid; ++l) {
+          const int64_t p = p0 + l;
+          for (int e = 0; e < D * D; ++e) gF[p * D * D + e] += grad_F_stress.m[e / D][e % D].v[l];
+          elastic_grads.mu[p] = grad_mu.v[l];
+          elastic_grads.lam[p] = grad_lam.v[l];
         }
+        return;
       }
       for (int l = 0; l < valid; ++l) store_grad_tau(p0 + l, lane_of(grad_tau, l));
     };

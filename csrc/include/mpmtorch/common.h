@@ -32,6 +32,8 @@ MPM_HOST_DEVICE float mpm_sqrt(float a) { return sqrtf(a); }
 MPM_HOST_DEVICE double mpm_sqrt(double a) { return sqrt(a); }
 MPM_HOST_DEVICE float mpm_log(float a) { return logf(a); }
 MPM_HOST_DEVICE double mpm_log(double a) { return log(a); }
+MPM_HOST_DEVICE float mpm_abs(float a) { return fabsf(a); }
+MPM_HOST_DEVICE double mpm_abs(double a) { return fabs(a); }
 #if defined(__CUDA_ARCH__)
 MPM_HOST_DEVICE bool mpm_isfinite(float a) { return isfinite(a); }
 MPM_HOST_DEVICE bool mpm_isfinite(double a) { return isfinite(a); }
@@ -51,6 +53,10 @@ template <typename T>
 MPM_HOST_DEVICE T mpm_select(bool c, T a, T b) {
   return c ? a : b;
 }
+
+// Whether the condition holds anywhere: here c itself; for a lane mask, in any lane (a loop runs while any lane
+// still needs it).
+MPM_HOST_DEVICE bool mpm_any(bool c) { return c; }
 
 template <typename T, int D>
 struct Vec {

@@ -184,6 +184,29 @@ MPM_HOST_DEVICE bool kirchhoff_stress(int32_t material, const Mat<T, 3>& F, T mu
   return kirchhoff_stress_3d<T>(material, F, mu, lam, tau);
 }
 
+// Fixed-corotated alone (straight-line code: also for a block of particles in SIMD lanes, csrc/cpu/lanes.h).
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 2> fixed_corotated_stress(const Mat<T, 2>& F, T mu, T lam) {
+  return fixed_corotated_stress_2d(F, mu, lam);
+}
+
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress(const Mat<T, 3>& F, T mu, T lam) {
+  return fixed_corotated_stress_3d(F, mu, lam);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void fixed_corotated_stress_vjp(const Mat<T, 2>& F, T mu, T lam, const Mat<T, 2>& G,
+                                                Mat<T, 2>& grad_F, T& grad_mu, T& grad_lam) {
+  fixed_corotated_stress_2d_vjp(F, mu, lam, G, grad_F, grad_mu, grad_lam);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void fixed_corotated_stress_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
+                                                Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+  fixed_corotated_stress_3d_vjp(F, mu, lam, G, grad_F, grad_mu, grad_lam);
+}
+
 template <typename T>
 MPM_HOST_DEVICE void kirchhoff_stress_vjp(int32_t material, const Mat<T, 2>& F, T mu, T lam, const Mat<T, 2>& G,
                                           Mat<T, 2>& grad_F, T& grad_mu, T& grad_lam) {

@@ -26,6 +26,12 @@
 // Materials (ids as material.h): 0 fixed-corotated P = 2 mu (F - R) + lam (J - 1) cof(F); 1 neo-Hookean
 // tau = mu (F F^T - I) + lam log(J) I, undefined for J <= 0 (returns false, tau = 0); 2 fluid tau = k J (J - 1) I,
 // k = lam + mu. cof(F) = J F^-T is written out, so J -> 0 stays finite.
+//
+// Straight-line code: every data-dependent choice (a Jacobi rotation's branch, the sort, the rank-deficient cases,
+// the pseudo-inverse) is a select (mpm_select) on a condition that is a bool here and a lane mask for a block of
+// particles in SIMD lanes (csrc/cpu/lanes.h), so the same source runs per particle (CPU, CUDA) and per block. The
+// Jacobi loop stops when no lane has anything left to rotate; a lane whose matrix has converged is left as it is by
+// the sweeps its neighbours still need, so each particle gets the values it gets alone.
 #pragma once
 
 #include "mpmtorch/common.h"
@@ -35,19 +41,18 @@ namespace mpmtorch {
 // Below this |sigma_j + sigma_k| the rotation's derivative along that axis is dropped (same values as the 2D
 // rotation_singular_eps of material.h, where the 2D analogue of sigma_1 + sigma_2 is r = |(F00 + F11, F10 - F01)|).
 template <typename T>
-MPM_HOST_DEVICE T rotation3_singular_eps() {
-  return sizeof(T) == 4 ? T(1e-6) : T(1e-12);
+MPM_HOST_DEVICE typename ScalarOf<T>::type rotation3_singular_eps() {
+  using S = typename ScalarOf<T>::type;
+  return sizeof(S) == 4 ? S(1e-6) : S(1e-12);
 }
 
 // Cyclic Jacobi converges quadratically; 3x3 in double reaches round-off in about 5 sweeps.
 constexpr int kJacobiMaxSweeps = 20;
 
-MPM_HOST_DEVICE float rot3_abs(float a) { return fabsf(a); }
-MPM_HOST_DEVICE double rot3_abs(double a) { return fabs(a); }
-
 template <typename T>
-MPM_HOST_DEVICE T rot3_machine_eps() {
-  return sizeof(T) == 4 ? T(1.1920929e-7) : T(2.220446049250313e-16);
+MPM_HOST_DEVICE typename ScalarOf<T>::type rot3_machine_eps() {
+  using S = typename ScalarOf<T>::type;
+  return sizeof(S) == 4 ? S(1.1920929e-7) : S(2.220446049250313e-16);
 }
 
 template <typename T>
@@ -102,45 +107,51 @@ MPM_HOST_DEVICE Mat<T, 3> skew_3d(const Vec<T, 3>& w) {
 // Eigen-decomposition of a symmetric A = V diag(lambda) V^T by cyclic Jacobi rotations; lambda unsorted.
 template <typename T>
 MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<T, 3>& V) {
+  using S = typename ScalarOf<T>::type;
   Mat<T, 3> A = A_in;
   V = Mat<T, 3>::identity();
-  const T eps = rot3_machine_eps<T>();
+  const S eps = rot3_machine_eps<T>();
   for (int sweep = 0; sweep < kJacobiMaxSweeps; ++sweep) {
     const T off = A.m[0][1] * A.m[0][1] + A.m[0][2] * A.m[0][2] + A.m[1][2] * A.m[1][2];
     const T diag = A.m[0][0] * A.m[0][0] + A.m[1][1] * A.m[1][1] + A.m[2][2] * A.m[2][2];
-    if (!(off > eps * eps * diag)) break;  // also stops on off == 0 and on NaN
+    // False on off == 0 and on NaN. A converged matrix is not rotated again, so its test stays false: the sweeps
+    // end for it exactly where the loop would have stopped for it alone.
+    const auto unconverged = off > eps * eps * diag;
+    if (!mpm_any(unconverged)) break;
     for (int k = 0; k < 3; ++k) {
       const int p = k == 2 ? 1 : 0;
       const int q = k == 0 ? 1 : 2;
       const T apq = A.m[p][q];
-      if (apq == T(0)) continue;
+      const auto rotate = unconverged & (apq != T(0));
       // Numerical Recipes' rotation: t = tan(phi) is the smaller root of t^2 + 2 theta t - 1 = 0.
       const T theta = (A.m[q][q] - A.m[p][p]) / (T(2) * apq);
-      const T at = rot3_abs(theta);
-      T t = at > T(1) / eps ? T(0.5) / theta : T(1) / (at + mpm_sqrt(at * at + T(1)));
-      if (at <= T(1) / eps && theta < T(0)) t = -t;
+      const T at = mpm_abs(theta);
+      const auto moderate = at <= S(1) / eps;
+      T t = mpm_select(moderate, T(1) / (at + mpm_sqrt(at * at + T(1))), S(0.5) / theta);
+      t = mpm_select(moderate & (theta < T(0)), -t, t);
       const T c = T(1) / mpm_sqrt(t * t + T(1));
       const T s = t * c;
       // A <- J^T A J and V <- V J for the plane rotation J (identity but J_pp = J_qq = c, J_pq = s, J_qp = -s),
       // written out: only rows and columns p and q change. Each entry is the sum the full 3x3 products formed, in
       // the same order (p < q), without their terms times 0 and 1, which added nothing: the same values for a
-      // fraction of the work (the full products were most of a 3D step's stress).
+      // fraction of the work (the full products were most of a 3D step's stress). Where `rotate` is false (a
+      // converged matrix, apq = 0) every entry keeps its value.
       for (int i = 0; i < 3; ++i) {  // columns p, q of A J
         const T aip = A.m[i][p], aiq = A.m[i][q];
-        A.m[i][p] = aip * c + aiq * (-s);
-        A.m[i][q] = aip * s + aiq * c;
+        A.m[i][p] = mpm_select(rotate, aip * c + aiq * (-s), aip);
+        A.m[i][q] = mpm_select(rotate, aip * s + aiq * c, aiq);
       }
       for (int j = 0; j < 3; ++j) {  // rows p, q of J^T (A J)
         const T apj = A.m[p][j], aqj = A.m[q][j];
-        A.m[p][j] = c * apj + (-s) * aqj;
-        A.m[q][j] = s * apj + c * aqj;
+        A.m[p][j] = mpm_select(rotate, c * apj + (-s) * aqj, apj);
+        A.m[q][j] = mpm_select(rotate, s * apj + c * aqj, aqj);
       }
-      A.m[p][q] = T(0);
-      A.m[q][p] = T(0);
+      A.m[p][q] = mpm_select(rotate, T(0), A.m[p][q]);
+      A.m[q][p] = mpm_select(rotate, T(0), A.m[q][p]);
       for (int i = 0; i < 3; ++i) {  // columns p, q of V J
         const T vip = V.m[i][p], viq = V.m[i][q];
-        V.m[i][p] = vip * c + viq * (-s);
-        V.m[i][q] = vip * s + viq * c;
+        V.m[i][p] = mpm_select(rotate, vip * c + viq * (-s), vip);
+        V.m[i][q] = mpm_select(rotate, vip * s + viq * c, viq);
       }
     }
   }
@@ -151,53 +162,54 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
 // sign(sigma_3) = sign(det F). See the file comment.
 template <typename T>
 MPM_HOST_DEVICE void signed_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& U, T sigma[3], Mat<T, 3>& V) {
+  using S = typename ScalarOf<T>::type;
   T lambda[3];
-  Mat<T, 3> V0;
-  symmetric_eigen_3d(matmul_tn(F, F), lambda, V0);
-  int order[3] = {0, 1, 2};
+  symmetric_eigen_3d(matmul_tn(F, F), lambda, V);
+  // Sort descending: a bubble sort of (lambda_j, column j of V), swapping on a strict <.
   for (int a = 0; a < 2; ++a)
-    for (int b = 0; b < 2 - a; ++b)
-      if (lambda[order[b]] < lambda[order[b + 1]]) {
-        const int tmp = order[b];
-        order[b] = order[b + 1];
-        order[b + 1] = tmp;
+    for (int b = 0; b < 2 - a; ++b) {
+      const auto swap = lambda[b] < lambda[b + 1];
+      const T lb = lambda[b];
+      lambda[b] = mpm_select(swap, lambda[b + 1], lb);
+      lambda[b + 1] = mpm_select(swap, lb, lambda[b + 1]);
+      for (int i = 0; i < 3; ++i) {
+        const T vb = V.m[i][b];
+        V.m[i][b] = mpm_select(swap, V.m[i][b + 1], vb);
+        V.m[i][b + 1] = mpm_select(swap, vb, V.m[i][b + 1]);
       }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) V.m[i][j] = V0.m[i][order[j]];
-  if (det_3d(V) < T(0))
-    for (int i = 0; i < 3; ++i) V.m[i][2] = -V.m[i][2];
+    }
+  const auto reflected = det_3d(V) < T(0);
+  for (int i = 0; i < 3; ++i) V.m[i][2] = mpm_select(reflected, -V.m[i][2], V.m[i][2]);
   const Mat<T, 3> B = matmul(F, V);
   // Columns of B, orthonormalized. A tiny column is replaced so that U stays a rotation (rank-deficient F).
   T scale = T(0);
   for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) scale = rot3_abs(B.m[i][j]) > scale ? rot3_abs(B.m[i][j]) : scale;
-  const T tiny = scale * T(64) * rot3_machine_eps<T>();
+    for (int j = 0; j < 3; ++j) scale = mpm_select(mpm_abs(B.m[i][j]) > scale, mpm_abs(B.m[i][j]), scale);
+  const T tiny = scale * S(64) * rot3_machine_eps<T>();
   Vec<T, 3> u1, u2, u3;
-  T n1 = mpm_sqrt(B.m[0][0] * B.m[0][0] + B.m[1][0] * B.m[1][0] + B.m[2][0] * B.m[2][0]);
-  if (n1 > tiny && n1 > T(0)) {
-    for (int i = 0; i < 3; ++i) u1[i] = B.m[i][0] / n1;
-  } else {
-    U = Mat<T, 3>::identity();  // F = 0 (to round-off): R = V V^T = I
-    for (int i = 0; i < 3; ++i) sigma[i] = T(0);
-    V = Mat<T, 3>::identity();
-    return;
-  }
-  T d = u1[0] * B.m[0][1] + u1[1] * B.m[1][1] + u1[2] * B.m[2][1];
+  const T n1 = mpm_sqrt(B.m[0][0] * B.m[0][0] + B.m[1][0] * B.m[1][0] + B.m[2][0] * B.m[2][0]);
+  // F = 0 (to round-off) where this is false: then R = V V^T = I (selected at the end).
+  const auto nonzero = (n1 > tiny) & (n1 > T(0));
+  for (int i = 0; i < 3; ++i) u1[i] = B.m[i][0] / n1;
+  const T d = u1[0] * B.m[0][1] + u1[1] * B.m[1][1] + u1[2] * B.m[2][1];
   for (int i = 0; i < 3; ++i) u2[i] = B.m[i][1] - d * u1[i];
   T n2 = mpm_sqrt(u2[0] * u2[0] + u2[1] * u2[1] + u2[2] * u2[2]);
-  if (!(n2 > tiny)) {
-    // Any unit vector orthogonal to u1: cross u1 with the axis it is least aligned with.
-    int k = 0;
-    for (int i = 1; i < 3; ++i)
-      if (rot3_abs(u1[i]) < rot3_abs(u1[k])) k = i;
-    Vec<T, 3> e = Vec<T, 3>::zero();
-    e[k] = T(1);
-    u2[0] = u1[1] * e[2] - u1[2] * e[1];
-    u2[1] = u1[2] * e[0] - u1[0] * e[2];
-    u2[2] = u1[0] * e[1] - u1[1] * e[0];
-    n2 = mpm_sqrt(u2[0] * u2[0] + u2[1] * u2[1] + u2[2] * u2[2]);
-  }
-  for (int i = 0; i < 3; ++i) u2[i] /= n2;
+  // Where u2 vanishes: any unit vector orthogonal to u1, u1 x e for the axis e it is least aligned with.
+  const auto rank_one = !(n2 > tiny);
+  const auto axis1 = mpm_abs(u1[1]) < mpm_abs(u1[0]);
+  const auto axis2 = mpm_abs(u1[2]) < mpm_select(axis1, mpm_abs(u1[1]), mpm_abs(u1[0]));
+  Vec<T, 3> e;
+  e[0] = mpm_select(axis1 | axis2, T(0), T(1));
+  e[1] = mpm_select(axis1 & !axis2, T(1), T(0));
+  e[2] = mpm_select(axis2, T(1), T(0));
+  Vec<T, 3> w;
+  w[0] = u1[1] * e[2] - u1[2] * e[1];
+  w[1] = u1[2] * e[0] - u1[0] * e[2];
+  w[2] = u1[0] * e[1] - u1[1] * e[0];
+  const T nw = mpm_sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+  for (int i = 0; i < 3; ++i) u2[i] = mpm_select(rank_one, w[i], u2[i]);
+  n2 = mpm_select(rank_one, nw, n2);
+  for (int i = 0; i < 3; ++i) u2[i] = u2[i] / n2;
   u3[0] = u1[1] * u2[2] - u1[2] * u2[1];
   u3[1] = u1[2] * u2[0] - u1[0] * u2[2];
   u3[2] = u1[0] * u2[1] - u1[1] * u2[0];
@@ -207,9 +219,17 @@ MPM_HOST_DEVICE void signed_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& U, T sigma[3],
     U.m[i][2] = u3[i];
   }
   for (int j = 0; j < 3; ++j) {
-    T s = T(0);
-    for (int i = 0; i < 3; ++i) s += U.m[i][j] * B.m[i][j];
-    sigma[j] = s;
+    T sj = T(0);
+    for (int i = 0; i < 3; ++i) sj += U.m[i][j] * B.m[i][j];
+    sigma[j] = sj;
+  }
+  for (int i = 0; i < 3; ++i) {
+    sigma[i] = mpm_select(nonzero, sigma[i], T(0));
+    for (int j = 0; j < 3; ++j) {
+      const T delta = i == j ? T(1) : T(0);
+      U.m[i][j] = mpm_select(nonzero, U.m[i][j], delta);
+      V.m[i][j] = mpm_select(nonzero, V.m[i][j], delta);
+    }
   }
 }
 
@@ -217,10 +237,10 @@ MPM_HOST_DEVICE void signed_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& U, T sigma[3],
 template <typename T>
 MPM_HOST_DEVICE Vec<T, 3> solve_rotation_system_3d(const Mat<T, 3>& V, const T sigma[3], const Vec<T, 3>& g) {
   Vec<T, 3> gv = matvec_t(V, g);
-  const T eps = rotation3_singular_eps<T>();
+  const auto eps = rotation3_singular_eps<T>();
   for (int i = 0; i < 3; ++i) {
     const T k = sigma[(i + 1) % 3] + sigma[(i + 2) % 3];
-    gv[i] = k > eps ? gv[i] / k : T(0);
+    gv[i] = mpm_select(k > eps, gv[i] / k, T(0));
   }
   return matvec(V, gv);
 }
@@ -281,18 +301,54 @@ MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d_vjp(const Mat<T, 3>& R, const Mat<
   return matmul(R, skew_3d(solve_rotation_system_3d(V, sigma, g)));
 }
 
+// Fixed-corotated (material 0) in 3D, tau = P F^T, and its VJP: straight-line code, so the same source runs per
+// particle and on a block of particles in SIMD lanes (csrc/cpu/lanes.h), as the 2D one in material.h.
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam) {
+  const T J = det_3d(F);
+  const Mat<T, 3> R = closest_rotation_3d(F);
+  const Mat<T, 3> cof = cofactor_3d(F);
+  Mat<T, 3> P;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R.m[i][j]) + lam * (J - T(1)) * cof.m[i][j];
+  return matmul_nt(P, F);
+}
+
+template <typename T>
+MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
+                                                   Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+  const T J = det_3d(F);
+  const Mat<T, 3> cof = cofactor_3d(F);
+  Mat<T, 3> V;
+  T sigma[3];
+  const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
+  Mat<T, 3> P, FmR;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      FmR.m[i][j] = T(2) * (F.m[i][j] - R.m[i][j]);
+      P.m[i][j] = mu * FmR.m[i][j] + lam * (J - T(1)) * cof.m[i][j];
+    }
+  // tau = P F^T:  dL/dP = G F,  dL/dF (from F^T) = G^T P.
+  const Mat<T, 3> GP = matmul(G, F);
+  grad_F = matmul_tn(G, P);
+  const T gP_cof = frobenius_dot(GP, cof);
+  const Mat<T, 3> dcof = cross_cofactor_3d(GP, F);
+  const Mat<T, 3> dR = closest_rotation_3d_vjp(R, V, sigma, GP);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      grad_F.m[i][j] += T(2) * mu * (GP.m[i][j] - dR.m[i][j]) +
+                        lam * (gP_cof * cof.m[i][j] + (J - T(1)) * dcof.m[i][j]);
+  grad_mu = frobenius_dot(GP, FmR);
+  grad_lam = (J - T(1)) * gP_cof;
+}
+
 // Returns false where the material is undefined (neo-Hookean with J <= 0); tau is then left as zero.
 template <typename T>
 MPM_HOST_DEVICE bool kirchhoff_stress_3d(int32_t material, const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& tau) {
   const T J = det_3d(F);
   tau = Mat<T, 3>::zero();
   if (material == 0) {  // fixed-corotated
-    const Mat<T, 3> R = closest_rotation_3d(F);
-    const Mat<T, 3> cof = cofactor_3d(F);
-    Mat<T, 3> P;
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j) P.m[i][j] = T(2) * mu * (F.m[i][j] - R.m[i][j]) + lam * (J - T(1)) * cof.m[i][j];
-    tau = matmul_nt(P, F);
+    tau = fixed_corotated_stress_3d(F, mu, lam);
     return true;
   }
   if (material == 1) {  // neo-Hookean
@@ -319,33 +375,13 @@ MPM_HOST_DEVICE void kirchhoff_stress_3d_vjp(int32_t material, const Mat<T, 3>& 
   grad_F = Mat<T, 3>::zero();
   grad_mu = T(0);
   grad_lam = T(0);
+  if (material == 0) {
+    fixed_corotated_stress_3d_vjp(F, mu, lam, G, grad_F, grad_mu, grad_lam);
+    return;
+  }
   const T J = det_3d(F);
   const Mat<T, 3> cof = cofactor_3d(F);
   const T trG = G.m[0][0] + G.m[1][1] + G.m[2][2];
-  if (material == 0) {
-    Mat<T, 3> V;
-    T sigma[3];
-    const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
-    Mat<T, 3> P, FmR;
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j) {
-        FmR.m[i][j] = T(2) * (F.m[i][j] - R.m[i][j]);
-        P.m[i][j] = mu * FmR.m[i][j] + lam * (J - T(1)) * cof.m[i][j];
-      }
-    // tau = P F^T:  dL/dP = G F,  dL/dF (from F^T) = G^T P.
-    const Mat<T, 3> GP = matmul(G, F);
-    grad_F = matmul_tn(G, P);
-    const T gP_cof = frobenius_dot(GP, cof);
-    const Mat<T, 3> dcof = cross_cofactor_3d(GP, F);
-    const Mat<T, 3> dR = closest_rotation_3d_vjp(R, V, sigma, GP);
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j)
-        grad_F.m[i][j] += T(2) * mu * (GP.m[i][j] - dR.m[i][j]) +
-                          lam * (gP_cof * cof.m[i][j] + (J - T(1)) * dcof.m[i][j]);
-    grad_mu = frobenius_dot(GP, FmR);
-    grad_lam = (J - T(1)) * gP_cof;
-    return;
-  }
   if (material == 1) {
     if (!(J > T(0))) return;
     // dL/dF = mu (G + G^T) F + lam tr(G) F^-T, F^-T = cof / J.
