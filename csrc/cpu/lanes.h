@@ -91,22 +91,92 @@ struct LaneIndex {
   static constexpr int N = R::kWidth;
   using Reg = typename R::Index;
   Reg i;
+  // >= 0 where the lanes are the N consecutive rows first_row .. first_row + N - 1 (a full block of particles in
+  // index order): gather_vec / gather_mat / Lanes::gather then load them whole and transpose (gather_rows). Any
+  // arithmetic on the index drops it.
+  int64_t first_row = -1;
   // first, first + 1, ..., each capped at `last`
   static LaneIndex iota(int64_t first, int64_t last) {
     LaneIndex r;
     for (int l = 0; l < N; ++l) r.i[l] = int32_t(first + l < last ? first + l : last);
+    if (last - first >= N - 1) r.first_row = first;
     return r;
   }
   // ps[0..count) (1 <= count <= N), the last one repeated in the lanes past count
   static LaneIndex of(const int64_t* ps, int count) {
     LaneIndex r;
-    for (int l = 0; l < N; ++l) r.i[l] = int32_t(ps[l < count ? l : count - 1]);
+    bool consecutive = count == N;
+    for (int l = 0; l < N; ++l) {
+      r.i[l] = int32_t(ps[l < count ? l : count - 1]);
+      consecutive = consecutive && ps[l < count ? l : count - 1] == ps[0] + l;
+    }
+    if (consecutive) r.first_row = ps[0];
     return r;
   }
   friend LaneIndex operator+(LaneIndex a, int32_t b) { return {a.i + b}; }
   friend LaneIndex operator*(LaneIndex a, int32_t b) { return {a.i * b}; }
   friend LaneIndex operator+(LaneIndex a, LaneIndex b) { return {a.i + b.i}; }
 };
+
+// Rows of K values: out[k] lane l = a[l * K + k], l < N, for the K the shuffles below are written for (a row of an
+// [n, 2] / [n, 2, 2] array of a 2D scene); gathers elsewhere. AVX2 registers only (the 512-bit levels gather).
+template <typename T, int K>
+struct RowShuffle {
+  static constexpr bool kHas = false;
+};
+#if !(defined(__AVX512F__) && defined(__AVX512DQ__))
+template <>
+struct RowShuffle<double, 2> {
+  static constexpr bool kHas = true;
+  static void load(const double* a, __m256d out[2]) {
+    const __m256d r0 = _mm256_loadu_pd(a), r1 = _mm256_loadu_pd(a + 4);  // (x0 y0 x1 y1), (x2 y2 x3 y3)
+    out[0] = _mm256_permute4x64_pd(_mm256_unpacklo_pd(r0, r1), 0xD8);    // (x0 x2 x1 x3) -> (x0 x1 x2 x3)
+    out[1] = _mm256_permute4x64_pd(_mm256_unpackhi_pd(r0, r1), 0xD8);
+  }
+};
+template <>
+struct RowShuffle<double, 4> {
+  static constexpr bool kHas = true;
+  static void load(const double* a, __m256d out[4]) {  // a 4 x 4 transpose
+    const __m256d r0 = _mm256_loadu_pd(a), r1 = _mm256_loadu_pd(a + 4), r2 = _mm256_loadu_pd(a + 8),
+                  r3 = _mm256_loadu_pd(a + 12);
+    const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);  // (r0_0 r1_0 r0_2 r1_2), ...
+    const __m256d t2 = _mm256_unpacklo_pd(r2, r3), t3 = _mm256_unpackhi_pd(r2, r3);
+    out[0] = _mm256_permute2f128_pd(t0, t2, 0x20);
+    out[1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+    out[2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+    out[3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+  }
+};
+template <>
+struct RowShuffle<float, 2> {
+  static constexpr bool kHas = true;
+  static void load(const float* a, __m256 out[2]) {
+    const __m256 r0 = _mm256_loadu_ps(a), r1 = _mm256_loadu_ps(a + 8);  // rows 0-3, rows 4-7
+    // (x0 x1 x4 x5 | x2 x3 x6 x7): the 64-bit pairs reordered 0 2 1 3
+    const __m256 x = _mm256_shuffle_ps(r0, r1, _MM_SHUFFLE(2, 0, 2, 0));
+    const __m256 y = _mm256_shuffle_ps(r0, r1, _MM_SHUFFLE(3, 1, 3, 1));
+    out[0] = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(x), 0xD8));
+    out[1] = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(y), 0xD8));
+  }
+};
+template <>
+struct RowShuffle<float, 4> {
+  static constexpr bool kHas = true;
+  static void load(const float* a, __m256 out[4]) {  // an 8 x 4 transpose
+    const __m256 r0 = _mm256_loadu_ps(a), r1 = _mm256_loadu_ps(a + 8), r2 = _mm256_loadu_ps(a + 16),
+                 r3 = _mm256_loadu_ps(a + 24);  // rows (0 1), (2 3), (4 5), (6 7)
+    const __m256 t0 = _mm256_unpacklo_ps(r0, r1), t1 = _mm256_unpackhi_ps(r0, r1);
+    const __m256 t2 = _mm256_unpacklo_ps(r2, r3), t3 = _mm256_unpackhi_ps(r2, r3);
+    // column k in the row order (0 2 4 6 | 1 3 5 7), then put in order
+    const __m256i order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    out[0] = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0)), order);
+    out[1] = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2)), order);
+    out[2] = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0)), order);
+    out[3] = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2)), order);
+  }
+};
+#endif
 
 template <typename T>
 struct LaneMask {
@@ -128,7 +198,9 @@ struct Lanes {
   Lanes(T s) : v(R::set1(s)) {}  // NOLINT: implicit, so T(0.5) * a and Vec<Lanes<T>, D>::zero() compile as for T
   explicit Lanes(typename R::Value a) : v(a) {}
 
-  static Lanes gather(const T* base, LaneIndex<T> i) { return Lanes(R::gather(base, i.i)); }
+  static Lanes gather(const T* base, LaneIndex<T> i) {
+    return i.first_row >= 0 ? Lanes(R::load(base + i.first_row)) : Lanes(R::gather(base, i.i));
+  }
   void store(T* p) const { R::store(p, v); }
 
   friend Lanes operator+(Lanes a, Lanes b) { return Lanes(a.v + b.v); }
@@ -146,16 +218,33 @@ struct Lanes {
   friend LaneMask<T> operator<=(Lanes a, Lanes b) { return {a.v <= b.v}; }
 };
 
-// Row `particle` of an [n, D] / [n, D, D] array, per lane.
+// Row `particle` of an [n, D] / [n, D, D] array, per lane: loaded whole and transposed where the lanes are
+// consecutive rows and RowShuffle has the row length, else gathered.
 template <int D, typename T>
 MPM_HOST_DEVICE Vec<Lanes<T>, D> gather_vec(const T* a, LaneIndex<T> particle) {
   Vec<Lanes<T>, D> r;
+  if constexpr (RowShuffle<T, D>::kHas) {
+    if (particle.first_row >= 0) {
+      typename LaneRegs<T>::Value v[D];
+      RowShuffle<T, D>::load(a + particle.first_row * D, v);
+      for (int c = 0; c < D; ++c) r[c] = Lanes<T>(v[c]);
+      return r;
+    }
+  }
   for (int c = 0; c < D; ++c) r[c] = Lanes<T>::gather(a, particle * D + c);
   return r;
 }
 template <int D, typename T>
 MPM_HOST_DEVICE Mat<Lanes<T>, D> gather_mat(const T* a, LaneIndex<T> particle) {
   Mat<Lanes<T>, D> r;
+  if constexpr (RowShuffle<T, D * D>::kHas) {
+    if (particle.first_row >= 0) {
+      typename LaneRegs<T>::Value v[D * D];
+      RowShuffle<T, D * D>::load(a + particle.first_row * (D * D), v);
+      for (int e = 0; e < D * D; ++e) r.m[e / D][e % D] = Lanes<T>(v[e]);
+      return r;
+    }
+  }
   for (int c = 0; c < D; ++c)
     for (int d = 0; d < D; ++d) r.m[c][d] = Lanes<T>::gather(a, particle * (D * D) + (c * D + d));
   return r;
