@@ -576,11 +576,12 @@ class Simulator(nn.Module):
         per step, the stress recomputed in the backward instead of saved) rather than the stress op and then the
         substep op. It does where every particle's stress is a compiled material's and none hardens (the stress is
         a function of F, mu and lam alone), in 2D, and in 3D without gradients. In 3D with gradients the two ops run:
-        the fused backward would recompute the 3D closest rotation (a Jacobi SVD, ~0.5 us a particle, more than a
-        particle's P2G and G2P together) where the two ops' backward reads the saved stress (36 more bytes per
-        particle-step); measured on a 3,648-particle ball, forward+backward 12.0-12.9 ms a step fused against
-        9.2-10.1 ms. Both give the same bits at the baseline kernel level; :attr:`fuse_stress` = False turns the
-        fused op off everywhere."""
+        the fused backward evaluates the 3D closest rotation (a Jacobi SVD) twice per particle, where the two ops'
+        backward reads the saved stress (36 more bytes per particle-step). With the Jacobi SVD one particle at a time
+        (~0.5 us) a 3,648-particle ball's forward+backward took 12.0-12.9 ms a step fused against 9.2-10.1 ms; with
+        it in SIMD lanes (~0.08 us, csrc/cpu/stress_lanes.h) the two are within noise, the fused op no faster
+        (2.12-2.53 against 2.08-2.52 ms at 32^3, 12.5 against 11.4 ms at 48^3). Both give the same bits at the
+        baseline kernel level; :attr:`fuse_stress` = False turns the fused op off everywhere."""
         return (self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups)
                 and (self.grid.dim == 2 or not torch.is_grad_enabled()))
 
