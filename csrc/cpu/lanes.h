@@ -1,8 +1,8 @@
 // SIMD lanes for the CPU kernels: one value per particle of a block of 8 (float) or 4 (double) particles, in one
 // AVX2 register (16 / 8 in an AVX-512 register where the level targets AVX-512: avx512, native on such a CPU). Lanes<T> has the arithmetic of a scalar T, so the shared device templates written as straight-line
-// code (Vec, Mat, matmul, update_deformation, BSpline<Order>::weights, the 2D fixed-corotated stress and its VJP)
-// compile for a whole block as they are; what needs lanes of its own (gathers, floor, sqrt, comparisons and
-// mpm_select) is here.
+// code (Vec, Mat, matmul, update_deformation, BSpline<Order>::weights, the 2D and 3D fixed-corotated stress and its
+// VJP, the 3D closest rotation of rotation3.h) compile for a whole block as they are; what needs lanes of its own
+// (gathers, rows loaded whole, floor, sqrt, abs, comparisons, and mpm_select / mpm_any on masks) is here.
 //
 // Compiled only where the compiler targets AVX2 and FMA (the avx2 / avx512 / native kernel levels, setup.py); the
 // baseline level has no MPMTORCH_CPU_LANES and keeps the scalar loops, as does a MPMTORCH_IDENTICAL_LEVELS=1 build
