@@ -5,7 +5,7 @@ Jacobi SVD of F^T F, mpmtorch/rotation3.h) and of its forward+backward, at each 
 
 Each level runs in a fresh interpreter (MPMTORCH_CPU_KERNELS=<level>), the levels taking turns in every round; the
 figures are medians over rounds of each round's best of 5 calls, in CPU time of the calling thread. F = I + 0.3 N(0, 1)
-entries (random stretches and rotations; one Jacobi sweep more than the near-rest F of a running simulation).
+entries (random stretches and rotations, farther from rest than a running simulation's F).
 """
 from __future__ import annotations
 

@@ -16,7 +16,8 @@ dtype), taking turns in every round as the levels do, and adds per float64 row
 
   forward_vs_float32, forward_backward_vs_float32   CPU-time ratio float64 / float32 at the same level and grid
 
-(one dtype per process, as a user runs it: in one process the two dtypes' saved states and grids evict each other).
+(one dtype per process, as a user runs it; with both in one process, float64 measured 1.59-1.70x at 128² where
+this measured 1.21-1.79x).
 """
 
 from __future__ import annotations
