@@ -485,6 +485,16 @@ def _canvas_point(page, x, y):
     return box["x"] + x * box["width"], box["y"] + (1 - y) * box["height"]
 
 
+def _wait_for_message(page, text: str, timeout_ms: int = 20000):
+    """Wait until the playground's message line contains ``text``; the wait's error names what it showed instead."""
+    try:
+        page.wait_for_function("t => document.querySelector('[data-testid=pg-message]').innerText.includes(t)",
+                               arg=text, timeout=timeout_ms)
+    except Exception as exc:
+        shown = page.get_by_test_id("pg-message").inner_text()
+        raise AssertionError(f"the playground message never said {text!r}; it says {shown!r}") from exc
+
+
 def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
     page, errors = _open(browser, server, pages)
     page.get_by_role("tab", name="Playground").click()
@@ -500,7 +510,9 @@ def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
     page.mouse.up()
     page.wait_for_function(f"() => mpmStudio.n > {n0}", timeout=20000)
     n1 = page.evaluate("mpmStudio.n")
-    assert "added a drawn blob of snow" in page.get_by_test_id("pg-message").inner_text()
+    # The frame loop may draw the new particles before the message's update reaches the page (they travel as two
+    # websocket messages from two tasks), so wait for the message rather than read it at once.
+    _wait_for_message(page, "added a drawn blob of snow")
     k = n1 - n0
     c1 = page.evaluate(f"mpmStudio.tailCom({k})")
     assert abs(c1[1] - 0.9) < 0.05 and 0.2 < c1[0] < 0.65, c1
@@ -513,6 +525,7 @@ def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
     page.mouse.click(*_canvas_point(page, 0.5, 0.85))
     page.wait_for_function(f"() => mpmStudio.n > {n1}", timeout=20000)
     n2 = page.evaluate("mpmStudio.n")
+    _wait_for_message(page, "of fluid")
     page.mouse.click(*_canvas_point(page, 0.5, 0.003))
     page.wait_for_function("() => document.querySelector('[data-testid=pg-message]').innerText.includes('refused')",
                            timeout=20000)
