@@ -10,11 +10,13 @@ a local label: 0.1.0+torch2.13.0.cpu, 0.1.0+torch2.14.1.cu130.
 
 Environment:
   MPMTORCH_CUDA=0|1|auto   force the CUDA build off / on, or decide from torch.version.cuda and nvcc (default auto)
-  MPMTORCH_DEBUG=1         -O0 -g
+  MPMTORCH_DEBUG=1         -O0 -g (the default is -O3 -g0: no debug info, which would cost ~40% of the compile)
   MPMTORCH_CPU_LEVELS=...  the instruction-set levels to build CPU kernel libraries for, comma-separated, from
                            baseline, avx2, avx512, native (default on x86-64: baseline,avx2; elsewhere baseline).
                            avx512 is not in the default: its 512-bit lanes gain only in float64 (1.05-1.20x over
-                           avx2: README, CPU kernel levels) and each level adds a full compile of csrc/cpu
+                           avx2: README, CPU kernel levels) and each level adds a full compile of csrc/cpu.
+                           `none` builds _C alone, without CPU kernels: .ci/cuda_compile_check.sh uses it to check
+                           the CUDA kernels without compiling csrc/cpu (such a build runs no op on a CPU tensor)
   MPMTORCH_NATIVE=1        shorthand for MPMTORCH_CPU_LEVELS=native: kernels for this CPU only (-march=native)
   MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off and without the SIMD lanes
                            (csrc/cpu/lanes.h): all levels then give the same bits on the same input, running the
@@ -103,6 +105,8 @@ def _cpu_levels() -> list:
     x86 = platform.machine().lower() in ("x86_64", "amd64")
     default = "baseline,avx2" if x86 else "baseline"
     levels = [v.strip() for v in os.environ.get("MPMTORCH_CPU_LEVELS", default).split(",") if v.strip()]
+    if levels == ["none"]:
+        return []  # _C alone: a compile check of the CUDA kernels (.ci/cuda_compile_check.sh), never a usable CPU build
     unknown = [v for v in levels if v not in CPU_LEVEL_FLAGS]
     if unknown or not levels:
         sys.exit(f"mpmtorch: MPMTORCH_CPU_LEVELS={os.environ.get('MPMTORCH_CPU_LEVELS')!r} names no known level "
@@ -114,7 +118,10 @@ def _cpu_levels() -> list:
 
 
 def _opt_flags() -> list:
-    return ["-O0", "-g"] if os.environ.get("MPMTORCH_DEBUG") == "1" else ["-O3"]
+    # -g0: Python's own CFLAGS (which setuptools passes first) often hold -g, and debug info for these template-heavy
+    # kernels costs ~40% of the compile (substep_cpu.cpp at avx2: 101 s -> 59 s, the same machine code) and 14x the
+    # object size. MPMTORCH_DEBUG=1 keeps it.
+    return ["-O0", "-g"] if os.environ.get("MPMTORCH_DEBUG") == "1" else ["-O3", "-g0"]
 
 
 def _level_sources(level: str) -> list:
@@ -159,14 +166,15 @@ def _extensions(with_cuda: bool, levels: list) -> list:
     opt = _opt_flags()
     cxx_flags = opt + ["-fvisibility=hidden"]
     kernels = [_cpu_kernel_extension(level, include_dirs) for level in levels]
-    print(f"mpmtorch: CPU kernel levels: {', '.join(levels)}")
+    print(f"mpmtorch: CPU kernel levels: {', '.join(levels) or 'none (no op runs on a CPU tensor in this build)'}")
     if with_cuda:
         # Kernels (*.cu, nvcc, no ATen) and their torch glue (*.cpp, the host compiler): see csrc/cuda/kernels.h.
         cuda_sources = sorted(glob.glob(os.path.join("csrc", "cuda", "*.cu"))) + sorted(
             glob.glob(os.path.join("csrc", "cuda", "*.cpp"))
         )
         print(f"mpmtorch: building CPU + CUDA kernels (torch CUDA {torch.version.cuda}, {len(cuda_sources)} files in csrc/cuda)")
-        nvcc_flags = opt + ["--expt-relaxed-constexpr", "-lineinfo"]
+        # nvcc takes no -g0 (and adds no host debug info unless given -g).
+        nvcc_flags = [f for f in opt if f != "-g0"] + ["--expt-relaxed-constexpr", "-lineinfo"]
         extra_inc = os.environ.get("MPMTORCH_CUDA_EXTRA_INCLUDE")
         if extra_inc:
             include_dirs += extra_inc.split(os.pathsep)

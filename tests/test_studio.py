@@ -178,14 +178,16 @@ def test_safe_path_never_leaves_its_folder(tmp_path):
     ("empty.png", b"", "empty"),
     ("notes.png", b"this is not a picture at all", "not an image"),
     ("tiny.png", None, "too small"),
-    ("huge.png", b"\x89PNG" + b"\0" * (50 * 2**20), "limit"),
+    ("huge.png", "huge", "limit"),
     ("blank.png", "blank", "empty"),
-])
+], ids=lambda v: v if isinstance(v, str) else None)  # the test ids name the files, never their bytes
 def test_bad_uploads_are_refused_with_a_message(tmp_path, name, data, why):
     if data is None:
         data = png((1, 1), disk=False)
     elif data == "blank":
         data = png(disk=False)
+    elif data == "huge":  # made here, not at collection: 50 MiB held for the session and printed in its test id
+        data = b"\x89PNG" + b"\0" * (50 * 2**20)
     with pytest.raises(ValueError, match=why):
         uploads.accept_upload(name, data, str(tmp_path))
     assert [f for f in os.listdir(tmp_path)] == []
