@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 "$PY" -m pip install --quiet --disable-pip-version-check "torch==2.13.0"
 "$PY" -m pip install --quiet --disable-pip-version-check numpy "hydra-core>=1.3" hydra-joblib-launcher tensorboard \
-    pillow tqdm "moviepy<2" matplotlib trimesh pytest setuptools wheel ninja "pot==0.9.7"
+    pillow tqdm "moviepy<2" matplotlib trimesh pytest "pytest-xdist==3.8.0" setuptools wheel ninja "pot==0.9.7"
 # The studio (mpmtorch[studio]): NiceGUI, and Playwright to drive the system Chromium in its browser tests.
 "$PY" -m pip install --quiet --disable-pip-version-check "nicegui==3.18.0" playwright
 "$PY" -m pip install --quiet --disable-pip-version-check --no-build-isolation --no-deps -e .
