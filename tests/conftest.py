@@ -262,6 +262,19 @@ def order(request):
     return request.param
 
 
+def min_particles_for_threads() -> int:
+    """kMinParticlesForThreads of csrc/cpu/parallel_cpu.h: CPU ops over fewer particles run on one thread, so a test
+    of thread-count determinism needs more (or MPMTORCH_MIN_PARTICLES_FOR_THREADS=0 in a fresh process)."""
+    import os
+    import re
+
+    header = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "csrc", "cpu", "parallel_cpu.h")
+    with open(header) as f:
+        found = re.search(r"constexpr int64_t kMinParticlesForThreads = (\d+);", f.read())
+    assert found, f"{header} no longer defines kMinParticlesForThreads"
+    return int(found.group(1))
+
+
 @pytest.fixture
 def restore_threads():
     """Restores torch's intra-op thread count after a test that changes it."""

@@ -109,7 +109,9 @@ print(json.dumps(out))
 
 
 def _rollout(level: str, threads: int = 1) -> dict:
-    env = dict(os.environ, MPMTORCH_CPU_KERNELS=level, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # Threads for every op (these scenes are below kMinParticlesForThreads, where ops would run on one thread).
+    env = dict(os.environ, MPMTORCH_CPU_KERNELS=level, MPMTORCH_MIN_PARTICLES_FOR_THREADS="0",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run([sys.executable, "-c", ROLLOUT, str(threads)], env=env, capture_output=True, text=True,
                          timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]

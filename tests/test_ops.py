@@ -30,6 +30,7 @@ from conftest import (
     forward_kwargs,
     face_xi,
     make_particles,
+    min_particles_for_threads,
     node_xi,
     random_like,
     random_xi,
@@ -453,6 +454,44 @@ def test_cpu_results_bit_identical_across_thread_counts(op, order, restore_threa
         assert torch.equal(grad1[name], grad2[name]), f"{op} grad_{name} differs between 1 and 2 threads"
 
 
+# A forward + backward substep of n particles on two threads, in a fresh process (the threshold is read once per
+# process), printed as a digest of its outputs and gradients.
+SMALL_OP = r"""
+import hashlib, sys, torch
+import mpmtorch
+sys.path.insert(0, "tests")
+from conftest import Grid, make_particles
+from test_ops import forward_backward, op_inputs
+torch.set_num_threads(2)
+grid = Grid(origin=(0.0, 0.0), dx=1.0 / 32, res=(32, 32))
+ps = make_particles(n=int(sys.argv[1]), grid=grid, order=2, dtype=torch.float64, seed=5)
+out, grad = forward_backward("substep", "ops", "compiled", *op_inputs("substep", ps, grid, 2))
+h = hashlib.sha256()
+for t in list(out) + [grad[k] for k in sorted(grad)]:
+    h.update(t.detach().contiguous().numpy().tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.parametrize("n", [300, 3000])
+def test_the_thread_threshold_changes_no_bit(n):
+    """Ops over fewer than kMinParticlesForThreads particles run on the calling thread; MPMTORCH_MIN_PARTICLES_FOR_THREADS
+    moves the threshold (0: threads for every op, a huge count: none). Below, at and above it, the bits are the same."""
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    digests = {}
+    for threshold in ("0", "100000000", "", "not a count"):
+        env = dict(os.environ, MPMTORCH_MIN_PARTICLES_FOR_THREADS=threshold)
+        run = subprocess.run([sys.executable, "-c", SMALL_OP, str(n)], env=env, capture_output=True, text=True,
+                             timeout=300, cwd=root)
+        assert run.returncode == 0, run.stderr[-3000:]
+        digests[threshold] = run.stdout.split()[-1]
+    assert len(set(digests.values())) == 1, digests
+
+
 def _band_particles(grid: Grid, order: int, rows: tuple[float, float], n: int, seed: int, dtype=torch.float32):
     """``n`` random particles whose axis-0 grid coordinate lies in ``rows`` (clipped to the valid region)."""
     gen = torch.Generator().manual_seed(seed)
@@ -472,7 +511,8 @@ def test_substep_on_a_band_of_rows(band, order, restore_threads):
     grid = Grid(origin=(0.0, 0.0), dx=1.0 / 64, res=(64, 64))
     rows = {"low_wall": (0.0, 4.0), "middle": (30.0, 33.5), "high_wall": (59.0, 64.0)}[band]
     full = make_particles(n=4000, grid=grid, order=order, dtype=torch.float32, seed=21)
-    ps = _band_particles(grid, order, rows, 300, seed=22)
+    # Enough particles that the op runs on both threads (fewer run on one: csrc/cpu/parallel_cpu.h).
+    ps = _band_particles(grid, order, rows, min_particles_for_threads() + 200, seed=22)
     results = {}
     for threads in (1, 2):
         torch.set_num_threads(threads)

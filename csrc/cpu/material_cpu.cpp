@@ -1,6 +1,5 @@
 // CPU kernels of the built-in material stress op and its backward op (the glue: csrc/glue/material_ops.h).
 #include <ATen/ATen.h>
-#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -21,7 +20,7 @@ struct CpuMaterial : CpuBackend {
   template <typename Block, typename One>
   static void for_each_particle(int64_t n, int lane_count, const Block& block, const One& one) {
     const int64_t blocks = (n + lane_count - 1) / lane_count;
-    at::parallel_for(0, blocks, std::max<int64_t>(1, 1024 / lane_count), [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, blocks, std::max<int64_t>(1, 1024 / lane_count), [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) {
         const int64_t p0 = b * lane_count;
         const int count = int(std::min<int64_t>(lane_count, n - p0));

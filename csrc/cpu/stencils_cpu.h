@@ -2,7 +2,6 @@
 // first particle that does not as a Status) and records each particle's first stencil row for the strip schedule.
 #pragma once
 
-#include <ATen/Parallel.h>
 
 #include <atomic>
 #include <vector>
@@ -26,7 +25,7 @@ std::vector<int64_t> stencil_base_rows(const T* x, int64_t n, const GridSpec<T, 
   std::vector<int64_t> base_row(n);
   std::atomic<int64_t> first_bad{n};
   std::atomic<int64_t> row_min{g.res[0]}, row_max{-1};
-  at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
     int64_t lo = g.res[0], hi = -1;
     for (int64_t p = begin; p < end; ++p) {
       // Only the bounds and the first stencil row: the weights are computed where they are used.

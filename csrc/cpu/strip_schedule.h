@@ -11,12 +11,12 @@
 // result does not depend on the chunking.
 #pragma once
 
-#include <ATen/Parallel.h>
-
 #include <algorithm>
 #include <cstdint>
 #include <type_traits>
 #include <vector>
+
+#include "parallel_cpu.h"
 
 namespace mpmtorch {
 
@@ -50,7 +50,7 @@ struct StripSchedule {
     }
     // count[c * num_strips + s]: particles of chunk c in strip s, then the offset of chunk c's first one in order.
     std::vector<int64_t> count(chunks * num_strips, 0);
-    at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         int64_t* cnt = count.data() + c * num_strips;
         for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) ++cnt[base_row[p] / strip_height];
@@ -66,7 +66,7 @@ struct StripSchedule {
       }
     }
     start[num_strips] = offset;
-    at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         int64_t* cursor = count.data() + c * num_strips;
         for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p)
@@ -103,7 +103,7 @@ struct StripSchedule {
       int64_t total = 0;
       for (int64_t k = 0; k < count; ++k) total += start[2 * k + phase + 1] - start[2 * k + phase];
       // A small phase runs on the calling thread: waking the other threads costs more than its work.
-      const int64_t tasks = total < kSerialPhase ? 1 : std::min<int64_t>(at::get_num_threads(), count);
+      const int64_t tasks = total < kSerialPhase ? 1 : std::min<int64_t>(op_threads(), count);
       // Task t runs strips k in [bounds[t], bounds[t + 1]): the first k whose preceding particles reach t / tasks of
       // the phase's particles.
       bounds.assign(tasks + 1, count);
@@ -113,7 +113,7 @@ struct StripSchedule {
         while (t < tasks && before * tasks >= t * total) bounds[t++] = k;
         before += start[2 * k + phase + 1] - start[2 * k + phase];
       }
-      at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
+      cpu_parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
         for (int64_t task = begin; task < end; ++task) {
           for (int64_t k = bounds[task]; k < bounds[task + 1]; ++k) {
             const int64_t s = 2 * k + phase;

@@ -4,7 +4,6 @@
 // inside P2G (and its VJP inside the P2G VJP), so a step is one op and one autograd node and saves no stress.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -70,7 +69,7 @@ struct NodeRange {
 template <typename T>
 void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
   const int64_t grain = std::max<int64_t>(1, kZeroGrainValues / per_node);
-  at::parallel_for(r.begin, r.end, grain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(r.begin, r.end, grain, [&](int64_t begin, int64_t end) {
     std::fill(a + begin * per_node, a + end * per_node, T(0));
   });
 }
@@ -167,7 +166,7 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
       p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
     });
   }
-  at::parallel_for(nodes.begin, nodes.end, kNodeGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(nodes.begin, nodes.end, kNodeGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i)
       grid_update_node(gp, i, grid_mass[i], Vec<T, D>::load(grid_mom + i * D)).store(grid_v + i * D);
   });
@@ -205,13 +204,13 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   if (lanes_fit<T, D>(s.n, nodes)) {
     constexpr int64_t N = Lanes<T>::N;
     const G2PLaneArgs<T, D> lanes{s.n, s.x, F, grid_v, x_new, v_new, C_new, F_new};
-    at::parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) g2p_advect_block<T, D, Order>(b, lanes, g, dinv, dt, clamp, box, first_bad);
     });
   } else  // NOLINT(readability/braces): the scalar loop below is the other branch
 #endif
   {
-    at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
       for (int64_t p = begin; p < end; ++p) {
         Stencil<T, D, Order> st;
         st.build(Vec<T, D>::load(s.x + p * D), g);
@@ -307,7 +306,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   });
   T* const grad_grid_mass = grad_grid_v + nodes * D;
   T* const grad_grid_mom = grad_grid_mass + nodes;
-  at::parallel_for(active.begin, active.end, kNodeGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(active.begin, active.end, kNodeGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       Vec<T, D> gmom;
       grid_update_node_vjp(gp, i, grid_mass[i], Vec<T, D>::load(grid_mom + i * D),
@@ -357,13 +356,13 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
       }
       for (int l = 0; l < valid; ++l) store_grad_tau(p0 + l, lane_of(grad_tau, l));
     };
-    at::parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
+    cpu_parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
       for (int64_t b = begin; b < end; ++b) p2g_vjp_block<T, D, Order>(b, args, g, dt, dinv, grad_tau_lanes);
     });
     return st;
   }
 #endif
-  at::parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(0, s.n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
       const Stencil<T, D, Order>& st = stencils.data()[p];
       const Mat<T, D> Cp = Mat<T, D>::load(s.C + p * D * D);

@@ -2,7 +2,6 @@
 // Scatters use the strip schedule (deterministic); gathers run in parallel over particles.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include "../glue/transfer_ops.h"
@@ -48,7 +47,7 @@ static Status p2g_backward(const at::Tensor&, const ParticleInputs<T, D>& in, co
   stencil_base_rows<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   const T dinv = inertia_inv<T, D, Order>(g);
-  at::parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
       Stencil<T, D, Order> s;
       s.build(Vec<T, D>::load(x + p * D), g);
@@ -85,7 +84,7 @@ static Status g2p(const at::Tensor& xt, const T* grid_v, const GridSpec<T, D>& g
   stencil_base_rows<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   const T dinv = inertia_inv<T, D, Order>(g);
-  at::parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
       Stencil<T, D, Order> s;
       s.build(Vec<T, D>::load(x + p * D), g);
@@ -146,7 +145,7 @@ static Status p2g_mass_backward(const at::Tensor& xt, const T* ggm, const T* m, 
   Status st;
   stencil_base_rows<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
-  at::parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
+  cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
       Stencil<T, D, Order> s;
       s.build(Vec<T, D>::load(x + p * D), g);
