@@ -11,7 +11,7 @@
 #     no AVX registers (tests/test_cpu_kernels.py), and the levels agree with baseline to rounding;
 #  3. under a mismatched torch (simulated: the running torch reports another version) `import mpmtorch` refuses with
 #     the one sentence that names both versions, before loading the extension.
-# Each step prints its running time. The wheel build is a full compile (about 1.5 min of a 2-core machine); the fresh
+# Each step prints its running time. The wheel build is a full compile (about 3 min of a 2-core machine); the fresh
 # venv's torch comes from pip's cache or find-links (no download where the machine keeps the wheel locally).
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
