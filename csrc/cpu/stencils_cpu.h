@@ -2,7 +2,6 @@
 // first particle that does not as a Status) and records each particle's first stencil row for the strip schedule.
 #pragma once
 
-
 #include <atomic>
 #include <vector>
 
