@@ -67,7 +67,8 @@ export TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}"
 export MPMTORCH_CUDA_EXTRA_INCLUDE="$SITE/nvidia/cu13/include"
 export MPMTORCH_CUDA=1
 # No CPU kernel level: this check is about the CUDA kernels and their glue in _C (the CPU levels are compiled by
-# the CPU build and the packaging check); csrc/cpu would add about two minutes of a 2-core machine here.
+# the CPU build and the packaging check). With the baseline level (and debug info) it took 291 s on a 2-core
+# machine, without either 98 s.
 export MPMTORCH_CPU_LEVELS=none
 export MAX_JOBS="${MAX_JOBS:-$(nproc)}"
 [ -d "$MPMTORCH_CUDA_EXTRA_INCLUDE" ] || { echo "cuda_compile_check: $MPMTORCH_CUDA_EXTRA_INCLUDE missing" >&2; exit 1; }
