@@ -299,3 +299,34 @@ def test_default_mass_threshold_keeps_nearly_empty_nodes(backend, dtype):
     s = Simulator(grid, dt=dt, gravity=gravity, walls=Walls.none(), backend=backend).rollout(q, n).final
     (g,) = torch.autograd.grad((s.x ** 2).sum() + (s.C ** 2).sum(), x)
     assert bool(torch.isfinite(g).all())
+
+
+# ------------------------------------------------------------------------------------------------ threads
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
+def test_a_3d_rollout_is_bit_identical_on_one_and_two_threads(dtype, restore_threads):
+    """The 3D scatter passes run bins cut along axes 0 and 1 in four phases, dealt to the threads by particle count
+    (csrc/cpu/strip_schedule.h). Two balls (one fixed-corotated, one neo-Hookean, their particles interleaved so that
+    lane blocks mix materials) of 12,000 particles, enough that every phase runs on both threads: the forward alone
+    (the fused stress) and forward + backward (the stress op, then the substep) give the same bits on 1 and 2 threads."""
+    grid = Grid.cube(24)
+    x = torch.cat([ball(6000, (0.38, 0.5, 0.5), 0.16, 3, dtype), ball(6000, (0.62, 0.52, 0.48), 0.16, 4, dtype)])
+    mixed = torch.randperm(12000, generator=torch.Generator().manual_seed(5))
+    material = (torch.arange(12000) >= 6000).long()[mixed]
+    p = Particles.uniform(x[mixed].contiguous(), 1.0, grid.dx ** 3 / 8, 1e3, 0.3)
+    p = Particles(x=p.x, mass=p.mass, vol=p.vol, E=p.E, nu=p.nu, material=material)
+    sim = Simulator(grid, [FixedCorotated(), NeoHookean()], dt=2e-4, gravity=(0.0, -9.8, 0.0))
+    results = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            forward = sim.rollout(p, 8).final
+        F0 = torch.eye(3, dtype=dtype).repeat(12000, 1, 1).mul(1.01).requires_grad_()
+        q = Particles(x=p.x, mass=p.mass, vol=p.vol, E=p.E, nu=p.nu, material=p.material, F=F0)
+        final = sim.rollout(q, 8).final
+        (final.x.sin().sum() + (final.F ** 2).sum()).backward()
+        results[threads] = (forward.x, forward.F, final.x.detach(), F0.grad)
+    for name, a, b in zip(("forward x", "forward F", "x", "dL/dF0"), results[1], results[2]):
+        assert torch.equal(a, b), f"{name} differs between 1 and 2 threads ({dtype})"
+    assert bool((results[1][0] != x[mixed]).any())  # the bodies moved

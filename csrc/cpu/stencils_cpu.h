@@ -1,5 +1,5 @@
 // Building the stencils of all particles on the CPU: checks that every stencil lies inside the grid (reporting the
-// first particle that does not as a Status) and records each particle's first stencil row for the strip schedule.
+// first particle that does not as a Status) and records each particle's bin of the strip schedule.
 #pragma once
 
 #include <atomic>
@@ -8,6 +8,7 @@
 #include "../kernel_args.h"
 #include "cpu_backend.h"
 #include "mpmtorch/bspline.h"
+#include "strip_schedule.h"
 
 namespace mpmtorch {
 
@@ -17,17 +18,26 @@ struct RowRange {
   int64_t lo = 0, hi = 0;
 };
 
-// `rows`, when given, receives the rows all stencils touch (a min / max reduction: the same for any thread count).
+// The strip schedule's layout of a grid for stencils of order Order.
 template <typename T, int D, int Order>
-std::vector<int64_t> stencil_base_rows(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
-                                       RowRange* rows = nullptr) {
-  std::vector<int64_t> base_row(n);
+StripLayout grid_strips(const GridSpec<T, D>& g) {
+  return strip_layout<D, BSpline<Order>::kWidth>(g.res);
+}
+
+// Each particle's bin in grid_strips(g) (StripSchedule's input). `rows`, when given, receives the rows all stencils
+// touch (a min / max reduction: the same for any thread count).
+template <typename T, int D, int Order>
+std::vector<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
+                                  RowRange* rows = nullptr) {
+  const StripLayout layout = grid_strips<T, D, Order>(g);
+  std::vector<int64_t> bin(n);
   std::atomic<int64_t> first_bad{n};
   std::atomic<int64_t> row_min{g.res[0]}, row_max{-1};
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
     int64_t lo = g.res[0], hi = -1;
     for (int64_t p = begin; p < end; ++p) {
-      // Only the bounds and the first stencil row: the weights are computed where they are used.
+      // Only the bounds and the first stencil node: the weights are computed where they are used.
+      int64_t base[D] = {};
       bool inside = true;
       for (int a = 0; a < D; ++a) {
         const T xi = (x[p * D + a] - g.origin[a]) * g.inv_dx;
@@ -37,14 +47,15 @@ std::vector<int64_t> stencil_base_rows(const T* x, int64_t n, const GridSpec<T, 
         // The float test implies this; the integer test keeps the no-out-of-bounds guarantee independent of rounding.
         const int64_t b = BSpline<Order>::base(xi);
         inside = b >= 0 && b + BSpline<Order>::kWidth <= g.res[a];
-        if (a == 0) base_row[p] = b;
+        base[a] = b;
       }
       if (!inside) {
         record_first(first_bad, p);
-        base_row[p] = 0;
+        for (int a = 0; a < D; ++a) base[a] = 0;
       }
-      lo = base_row[p] < lo ? base_row[p] : lo;
-      hi = base_row[p] > hi ? base_row[p] : hi;
+      bin[p] = strip_bin<BSpline<Order>::kWidth>(layout, base);
+      lo = base[0] < lo ? base[0] : lo;
+      hi = base[0] > hi ? base[0] : hi;
     }
     if (rows != nullptr) {
       record_first(row_min, lo);
@@ -59,7 +70,7 @@ std::vector<int64_t> stencil_base_rows(const T* x, int64_t n, const GridSpec<T, 
     rows->lo = n > 0 ? row_min.load() : 0;
     rows->hi = n > 0 ? row_max.load() + BSpline<Order>::kWidth : 0;
   }
-  return base_row;
+  return bin;
 }
 
 }  // namespace mpmtorch

@@ -5,20 +5,53 @@
 // a strip particles run sequentially in index order. Each node therefore receives its contributions in an order
 // fixed by the input alone: same input -> same bits, whatever torch.get_num_threads() is.
 //
-// Which thread runs which strip does not change any bits, so the strips of a phase are dealt to the threads in
-// contiguous runs of about equal particle counts (not of equal strip counts: a body covers a few strips of the grid).
+// In 3D the grid is cut along all three axes, into bins of kWidth³ nodes run in 8 phases (the parities of the three
+// bin indices); bins whose indices differ by 2 along any axis touch no common node. A body covers few strips of a 3D
+// grid (the peer benchmark's 48³ ball: six, three a phase; its 32³ ball: four), and three strips cannot be shared
+// evenly by two threads; cut along three axes, a phase has 6-17 bins to share (scripts/strip_balance.py). In 2D the
+// strips stay uncut: two more phases would cost two more parallel regions in every scatter pass of a step that takes
+// a tenth of a millisecond.
+//
+// Which thread runs which bin does not change any bits, so the bins of a phase are dealt to the threads in contiguous
+// runs of about equal particle counts (not of equal bin counts: a body covers part of the grid).
 // The binning itself is a stable counting sort, run in fixed chunks of particles in parallel for large inputs; its
 // result does not depend on the chunking.
 #pragma once
 
 #include <algorithm>
 #include <cstdint>
-#include <type_traits>
 #include <vector>
 
 #include "parallel_cpu.h"
 
 namespace mpmtorch {
+
+// How a grid is cut into the schedule's bins: strips[a] bins along each of the first `axes` axes (1 along the
+// others). Bin (i0, i1, i2) is (i0 * strips[1] + i1) * strips[2] + i2.
+struct StripLayout {
+  int axes = 1;
+  int64_t strips[3] = {0, 1, 1};
+  int64_t bins() const { return strips[0] * strips[1] * strips[2]; }
+};
+
+// The layout for a D-dimensional grid of `res` nodes per axis and stencils `Width` nodes wide: strips along axis 0
+// in 2D, bins cut along every axis in 3D.
+template <int D, int Width>
+StripLayout strip_layout(const int64_t* res) {
+  StripLayout layout;
+  layout.axes = D == 3 ? 3 : 1;
+  for (int a = 0; a < layout.axes; ++a) layout.strips[a] = (res[a] + Width - 1) / Width;
+  return layout;
+}
+
+// The bin of a stencil whose first node is base[0..D) (the divisions are by a compile-time constant: a division by a
+// variable cost the schedule most of its time).
+template <int Width>
+inline int64_t strip_bin(const StripLayout& layout, const int64_t* base) {
+  int64_t bin = 0;
+  for (int a = 0; a < 3; ++a) bin = bin * layout.strips[a] + (a < layout.axes ? base[a] / Width : 0);
+  return bin;
+}
 
 struct StripSchedule {
   // Inputs below 2 * kBinChunk particles are binned on the calling thread.
@@ -27,50 +60,45 @@ struct StripSchedule {
   // microseconds, more than scattering a few hundred particles).
   static constexpr int64_t kSerialPhase = 256;
 
-  int64_t num_strips = 0;
-  std::vector<int64_t> start;  // [num_strips + 1] offsets into order
-  std::vector<int64_t> order;  // [N] particle indices sorted (stably) by strip
+  StripLayout layout;
+  std::vector<int64_t> start;  // [layout.bins() + 1] offsets into order
+  std::vector<int64_t> order;  // [N] particle indices sorted (stably) by bin
 
-  // base_row[p]: first stencil row of particle p, in [0, res0). The strip height (the stencil width) is a
-  // compile-time constant, std::integral_constant<int, kWidth>: the binning divides every particle's row by it,
-  // twice, and a division by a variable cost the schedule most of its time.
-  template <typename StripHeight>
-  StripSchedule(const int64_t* base_row, int64_t n, int64_t res0, StripHeight) {
-    constexpr int64_t strip_height = StripHeight::value;
-    num_strips = (res0 + strip_height - 1) / strip_height;
-    start.assign(num_strips + 1, 0);
+  // bin[p]: the bin of particle p's stencil, in [0, layout.bins()) (strip_bin).
+  StripSchedule(const int64_t* bin, int64_t n, const StripLayout& strips) : layout(strips) {
+    const int64_t bins = layout.bins();
+    start.assign(bins + 1, 0);
     order.resize(n);
     const int64_t chunks = n < 2 * kBinChunk ? 1 : (n + kBinChunk - 1) / kBinChunk;
     if (chunks == 1) {
-      for (int64_t p = 0; p < n; ++p) ++start[base_row[p] / strip_height + 1];
-      for (int64_t s = 0; s < num_strips; ++s) start[s + 1] += start[s];
+      for (int64_t p = 0; p < n; ++p) ++start[bin[p] + 1];
+      for (int64_t s = 0; s < bins; ++s) start[s + 1] += start[s];
       std::vector<int64_t> cursor(start.begin(), start.end() - 1);
-      for (int64_t p = 0; p < n; ++p) order[cursor[base_row[p] / strip_height]++] = p;
+      for (int64_t p = 0; p < n; ++p) order[cursor[bin[p]]++] = p;
       return;
     }
-    // count[c * num_strips + s]: particles of chunk c in strip s, then the offset of chunk c's first one in order.
-    std::vector<int64_t> count(chunks * num_strips, 0);
+    // count[c * bins + s]: particles of chunk c in bin s, then the offset of chunk c's first one in order.
+    std::vector<int64_t> count(chunks * bins, 0);
     cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
-        int64_t* cnt = count.data() + c * num_strips;
-        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) ++cnt[base_row[p] / strip_height];
+        int64_t* cnt = count.data() + c * bins;
+        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) ++cnt[bin[p]];
       }
     });
     int64_t offset = 0;
-    for (int64_t s = 0; s < num_strips; ++s) {
+    for (int64_t s = 0; s < bins; ++s) {
       start[s] = offset;
       for (int64_t c = 0; c < chunks; ++c) {
-        const int64_t k = count[c * num_strips + s];
-        count[c * num_strips + s] = offset;
+        const int64_t k = count[c * bins + s];
+        count[c * bins + s] = offset;
         offset += k;
       }
     }
-    start[num_strips] = offset;
+    start[bins] = offset;
     cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
-        int64_t* cursor = count.data() + c * num_strips;
-        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p)
-          order[cursor[base_row[p] / strip_height]++] = p;
+        int64_t* cursor = count.data() + c * bins;
+        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) order[cursor[bin[p]]++] = p;
       }
     });
   }
@@ -83,7 +111,7 @@ struct StripSchedule {
     });
   }
 
-  // fn(ps, count) scatters the particles ps[0..count) in that order, 1 <= count <= Block: a strip's particles in
+  // fn(ps, count) scatters the particles ps[0..count) in that order, 1 <= count <= Block: a bin's particles in
   // consecutive blocks of Block (the last one part-filled), for kernels that work on a block at a time.
   template <int Block, typename Fn>
   void for_each_block(const Fn& fn) const {
@@ -93,31 +121,60 @@ struct StripSchedule {
   }
 
  private:
-  // fn(ps, count) once per non-empty strip, with its particles in order; the phases and threads as described above.
+  // Cuts a phase's bins (in bin order) into `tasks` contiguous runs of about equal particle counts: run t ends at
+  // the bin boundary nearest to (t + 1) / tasks of the phase's `total` particles; task t's bins are
+  // bins[bounds[t]..bounds[t + 1]). Contiguous runs keep a thread's bins side by side in the grid, in the same core's
+  // cache for the grid update and the next pass: dealing the bins largest first balanced as well and measured slower
+  // on two threads (32³: 3.76 against 2.06 ms a step forward+backward, scripts/strip_balance.py for the balance).
+  // Until session 10 a run took bins until it held its share, which could leave 99% of a phase of three strips on
+  // one thread (a body's middle strips are its largest).
+  void runs(const std::vector<int64_t>& bins, int64_t tasks, int64_t total, std::vector<int64_t>& bounds) const {
+    const int64_t count = int64_t(bins.size());
+    bounds.assign(tasks + 1, count);
+    bounds[0] = 0;
+    int64_t before = 0, t = 1;
+    for (int64_t k = 0; k < count && t < tasks; ++k) {
+      const int64_t size = start[bins[k] + 1] - start[bins[k]];
+      // Cut before bin k where its share t * total / tasks is nearer to `before` than to before + size.
+      while (t < tasks && (2 * before + size) * tasks >= 2 * t * total) bounds[t++] = k;
+      before += size;
+    }
+  }
+
+  // fn(ps, count) once per non-empty bin, with its particles in order; the phases and threads as described above.
   template <typename Fn>
   void for_each_strip(const Fn& fn) const {
-    std::vector<int64_t> bounds;
-    for (int64_t phase = 0; phase < 2; ++phase) {
-      const int64_t count = (num_strips - phase + 1) / 2;  // strips 2k + phase, k in [0, count)
-      if (count == 0) continue;
+    std::vector<int64_t> bins, bounds;
+    const int64_t* n = layout.strips;
+    for (int phase = 0; phase < (1 << layout.axes); ++phase) {
+      // This phase's bins: i_a % 2 == parity[a] along each cut axis, in bin order.
+      int64_t parity[3] = {0, 0, 0}, step[3] = {1, 1, 1};
+      for (int a = 0; a < layout.axes; ++a) {
+        parity[a] = (phase >> (layout.axes - 1 - a)) & 1;
+        step[a] = 2;
+      }
+      bins.clear();
       int64_t total = 0;
-      for (int64_t k = 0; k < count; ++k) total += start[2 * k + phase + 1] - start[2 * k + phase];
+      for (int64_t i0 = parity[0]; i0 < n[0]; i0 += step[0]) {
+        for (int64_t i1 = parity[1]; i1 < n[1]; i1 += step[1]) {
+          for (int64_t i2 = parity[2]; i2 < n[2]; i2 += step[2]) {
+            const int64_t b = (i0 * n[1] + i1) * n[2] + i2;
+            if (start[b + 1] == start[b]) continue;
+            bins.push_back(b);
+            total += start[b + 1] - start[b];
+          }
+        }
+      }
+      const int64_t count = int64_t(bins.size());
+      if (count == 0) continue;
       // A small phase runs on the calling thread: waking the other threads costs more than its work.
       const int64_t tasks = total < kSerialPhase ? 1 : std::min<int64_t>(op_threads(), count);
-      // Task t runs strips k in [bounds[t], bounds[t + 1]): the first k whose preceding particles reach t / tasks of
-      // the phase's particles.
-      bounds.assign(tasks + 1, count);
-      bounds[0] = 0;
-      int64_t before = 0, t = 1;
-      for (int64_t k = 0; k < count && t < tasks; ++k) {
-        while (t < tasks && before * tasks >= t * total) bounds[t++] = k;
-        before += start[2 * k + phase + 1] - start[2 * k + phase];
-      }
+      runs(bins, tasks, total, bounds);
       cpu_parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
         for (int64_t task = begin; task < end; ++task) {
           for (int64_t k = bounds[task]; k < bounds[task + 1]; ++k) {
-            const int64_t s = 2 * k + phase;
-            if (start[s + 1] > start[s]) fn(order.data() + start[s], start[s + 1] - start[s]);
+            const int64_t b = bins[k];  // the task's bins, in bin order
+            fn(order.data() + start[b], start[b + 1] - start[b]);
           }
         }
       });

@@ -180,9 +180,9 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   T *x_new = out.x, *v_new = out.v, *C_new = out.C, *F_new = out.F;
   Status st;
   RowRange touched;
-  const auto rows = stencil_base_rows<T, D, Order>(s.x, s.n, g, st, &touched);
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &touched);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
+  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
   const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D));
@@ -243,9 +243,9 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
   Status st;
   RowRange touched;
-  const auto rows = stencil_base_rows<T, D, Order>(s.x, s.n, g, st, &touched);
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &touched);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), s.n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
+  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
   const NodeRange active(touched, nodes / g.res[0]);
   const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;

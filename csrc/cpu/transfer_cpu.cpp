@@ -23,9 +23,9 @@ static Status p2g(const at::Tensor&, const ParticleInputs<T, D>& in, const GridS
   const T *x = in.x, *v = in.v, *C = in.C, *tau = in.tau, *m = in.m, *vol = in.vol;
   const int64_t n = in.n;
   Status st;
-  const auto rows = stencil_base_rows<T, D, Order>(x, n, g, st);
+  const auto bins = stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
+  const StripSchedule schedule(bins.data(), n, grid_strips<T, D, Order>(g));
   const T dinv = inertia_inv<T, D, Order>(g);
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
@@ -44,7 +44,7 @@ static Status p2g_backward(const at::Tensor&, const ParticleInputs<T, D>& in, co
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
   const int64_t n = in.n;
   Status st;
-  stencil_base_rows<T, D, Order>(x, n, g, st);
+  stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   const T dinv = inertia_inv<T, D, Order>(g);
   cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
@@ -81,7 +81,7 @@ static Status g2p(const at::Tensor& xt, const T* grid_v, const GridSpec<T, D>& g
   const T* x = xt.data_ptr<T>();
   const int64_t n = xt.size(0);
   Status st;
-  stencil_base_rows<T, D, Order>(x, n, g, st);
+  stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   const T dinv = inertia_inv<T, D, Order>(g);
   cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
@@ -104,12 +104,12 @@ static Status g2p_backward(const at::Tensor& xt, const T* gv, const T* gC, const
   const T* x = xt.data_ptr<T>();
   const int64_t n = xt.size(0);
   Status st;
-  const auto rows = stencil_base_rows<T, D, Order>(x, n, g, st);
+  const auto bins = stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   const T dinv = inertia_inv<T, D, Order>(g);
   // dL/dv_i is a scatter, so the pass runs in strip order (race-free, deterministic); dL/dx is gathered in the same
   // stencil loop.
-  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
+  const StripSchedule schedule(bins.data(), n, grid_strips<T, D, Order>(g));
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
     s.build(Vec<T, D>::load(x + p * D), g);
@@ -126,9 +126,9 @@ static Status p2g_mass(const at::Tensor& xt, const T* m, const GridSpec<T, D>& g
   const T* x = xt.data_ptr<T>();
   const int64_t n = xt.size(0);
   Status st;
-  const auto rows = stencil_base_rows<T, D, Order>(x, n, g, st);
+  const auto bins = stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
-  const StripSchedule schedule(rows.data(), n, g.res[0], std::integral_constant<int, BSpline<Order>::kWidth>{});
+  const StripSchedule schedule(bins.data(), n, grid_strips<T, D, Order>(g));
   schedule.for_each([&](int64_t p) {
     Stencil<T, D, Order> s;
     s.build(Vec<T, D>::load(x + p * D), g);
@@ -143,7 +143,7 @@ static Status p2g_mass_backward(const at::Tensor& xt, const T* ggm, const T* m, 
   const T* x = xt.data_ptr<T>();
   const int64_t n = xt.size(0);
   Status st;
-  stencil_base_rows<T, D, Order>(x, n, g, st);
+  stencil_bins<T, D, Order>(x, n, g, st);
   if (!st.ok()) return st;
   cpu_parallel_for(0, n, kParticleGrain, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {

@@ -47,7 +47,7 @@ struct LaneClampBox {
   LaneMask<T> outside(const Lanes<T>& xn, int c) const { return (xn < lo[c]) | (xn > hi[c]); }
 };
 
-// A block's stencils (Stencil::build per lane, without its bounds test: stencil_base_rows checked every particle
+// A block's stencils (Stencil::build per lane, without its bounds test: stencil_bins checked every particle
 // before the passes run).
 template <typename T, int D, int Order>
 struct LaneStencil {
