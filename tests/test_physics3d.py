@@ -306,10 +306,11 @@ def test_default_mass_threshold_keeps_nearly_empty_nodes(backend, dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
 def test_a_3d_rollout_is_bit_identical_on_one_and_two_threads(dtype, restore_threads):
-    """The 3D scatter passes run bins cut along axes 0 and 1 in four phases, dealt to the threads by particle count
-    (csrc/cpu/strip_schedule.h). Two balls (one fixed-corotated, one neo-Hookean, their particles interleaved so that
-    lane blocks mix materials) of 12,000 particles, enough that every phase runs on both threads: the forward alone
-    (the fused stress) and forward + backward (the stress op, then the substep) give the same bits on 1 and 2 threads."""
+    """The 3D scatter passes run bins cut along all three axes in eight phases, each phase's bins split between the
+    threads by particle count (csrc/cpu/strip_schedule.h). Two balls (one fixed-corotated, one neo-Hookean, their
+    particles interleaved so that lane blocks mix materials) of 12,000 particles, enough that the phases run on both
+    threads and the binning in parallel chunks: the forward alone (the fused stress) and forward + backward (the
+    stress op, then the substep) give the same bits on 1 and 2 threads."""
     grid = Grid.cube(24)
     x = torch.cat([ball(6000, (0.38, 0.5, 0.5), 0.16, 3, dtype), ball(6000, (0.62, 0.52, 0.48), 0.16, 4, dtype)])
     mixed = torch.randperm(12000, generator=torch.Generator().manual_seed(5))
@@ -330,3 +331,20 @@ def test_a_3d_rollout_is_bit_identical_on_one_and_two_threads(dtype, restore_thr
     for name, a, b in zip(("forward x", "forward F", "x", "dL/dF0"), results[1], results[2]):
         assert torch.equal(a, b), f"{name} differs between 1 and 2 threads ({dtype})"
     assert bool((results[1][0] != x[mixed]).any())  # the bodies moved
+
+
+def test_binning_many_particles_on_a_fine_3d_grid(restore_threads):
+    """200,000 particles on a 96³ grid (35,937 bins): the schedule bins them in parallel chunks, fewer chunks than
+    their count alone asks for (the count table is capped, csrc/cpu/strip_schedule.h). Every particle lands once: the
+    grid mass matches the reference twin and is bit-identical on 1 and 2 threads."""
+    grid = Grid.cube(96)
+    x = ball(200_000, (0.5, 0.5, 0.5), 0.4, 7)
+    mass = torch.rand(200_000, generator=torch.Generator().manual_seed(8), dtype=F64)
+    masses = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        masses[threads] = p2g_mass(x, mass, grid.origin, grid.dx, grid.res, 2)
+    assert torch.equal(masses[1], masses[2])
+    expected = p2g_mass(x, mass, grid.origin, grid.dx, grid.res, 2, backend="reference")
+    torch.testing.assert_close(masses[1], expected, rtol=1e-12, atol=1e-12)
+    assert float(masses[1].sum()) == pytest.approx(float(mass.sum()), rel=1e-12)

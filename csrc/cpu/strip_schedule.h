@@ -6,9 +6,10 @@
 // fixed by the input alone: same input -> same bits, whatever torch.get_num_threads() is.
 //
 // In 3D the grid is cut along all three axes, into bins of kWidth³ nodes run in 8 phases (the parities of the three
-// bin indices); bins whose indices differ by 2 along any axis touch no common node. A body covers few strips of a 3D
-// grid (the peer benchmark's 48³ ball: six, three a phase; its 32³ ball: four), and three strips cannot be shared
-// evenly by two threads; cut along three axes, a phase has 6-17 bins to share (scripts/strip_balance.py). In 2D the
+// bin indices): two bins of one phase differ by 2 or more along some axis, so they touch no common node. A body covers
+// few strips of a 3D grid (the peer benchmark's 48³ ball: six, three a phase; its 32³ ball: four), and three strips
+// cannot be shared evenly by two threads; cut along three axes, a phase has 4-17 bins to share
+// (scripts/strip_balance.py). In 2D the
 // strips stay uncut: two more phases would cost two more parallel regions in every scatter pass of a step that takes
 // a tenth of a millisecond.
 //
@@ -56,6 +57,9 @@ inline int64_t strip_bin(const StripLayout& layout, const int64_t* base) {
 struct StripSchedule {
   // Inputs below 2 * kBinChunk particles are binned on the calling thread.
   static constexpr int64_t kBinChunk = 4096;
+  // The parallel binning counts per chunk and bin; fewer chunks where that table would pass this many entries (a
+  // 256³ grid has 614,125 bins: one chunk, where a million particles would have made 245 and a 1.2 GB table).
+  static constexpr int64_t kMaxCountEntries = int64_t(1) << 20;
   // Phases of fewer particles scatter on the calling thread (a parallel region's wake-up and barrier cost several
   // microseconds, more than scattering a few hundred particles).
   static constexpr int64_t kSerialPhase = 256;
@@ -69,7 +73,9 @@ struct StripSchedule {
     const int64_t bins = layout.bins();
     start.assign(bins + 1, 0);
     order.resize(n);
-    const int64_t chunks = n < 2 * kBinChunk ? 1 : (n + kBinChunk - 1) / kBinChunk;
+    const int64_t most_chunks = std::max<int64_t>(1, kMaxCountEntries / std::max<int64_t>(1, bins));
+    const int64_t chunks = n < 2 * kBinChunk ? 1 : std::min((n + kBinChunk - 1) / kBinChunk, most_chunks);
+    const int64_t per_chunk = (n + chunks - 1) / chunks;
     if (chunks == 1) {
       for (int64_t p = 0; p < n; ++p) ++start[bin[p] + 1];
       for (int64_t s = 0; s < bins; ++s) start[s + 1] += start[s];
@@ -82,7 +88,7 @@ struct StripSchedule {
     cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         int64_t* cnt = count.data() + c * bins;
-        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) ++cnt[bin[p]];
+        for (int64_t p = c * per_chunk, e = std::min(n, p + per_chunk); p < e; ++p) ++cnt[bin[p]];
       }
     });
     int64_t offset = 0;
@@ -98,7 +104,7 @@ struct StripSchedule {
     cpu_parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         int64_t* cursor = count.data() + c * bins;
-        for (int64_t p = c * kBinChunk, e = std::min(n, p + kBinChunk); p < e; ++p) order[cursor[bin[p]]++] = p;
+        for (int64_t p = c * per_chunk, e = std::min(n, p + per_chunk); p < e; ++p) order[cursor[bin[p]]++] = p;
       }
     });
   }
