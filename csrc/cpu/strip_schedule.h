@@ -130,7 +130,7 @@ struct StripSchedule {
   // Cuts a phase's bins (in bin order) into `tasks` contiguous runs of about equal particle counts: run t ends at
   // the bin boundary nearest to (t + 1) / tasks of the phase's `total` particles; task t's bins are
   // bins[bounds[t]..bounds[t + 1]). Contiguous runs keep a thread's bins side by side in the grid, in the same core's
-  // cache for the grid update and the next pass: dealing the bins largest first balanced as well and measured slower
+  // cache for the grid update and the next pass: dealing the bins largest first balanced better and measured slower
   // on two threads (32³: 3.76 against 2.06 ms a step forward+backward, scripts/strip_balance.py for the balance).
   // Until session 10 a run took bins until it held its share, which could leave 99% of a phase of three strips on
   // one thread (a body's middle strips are its largest).
