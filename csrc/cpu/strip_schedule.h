@@ -9,9 +9,8 @@
 // bin indices): two bins of one phase differ by 2 or more along some axis, so they touch no common node. A body covers
 // few strips of a 3D grid (the peer benchmark's 48³ ball: six, three a phase; its 32³ ball: four), and three strips
 // cannot be shared evenly by two threads; cut along three axes, a phase has 4-17 bins to share
-// (scripts/strip_balance.py). In 2D the
-// strips stay uncut: two more phases would cost two more parallel regions in every scatter pass of a step that takes
-// a tenth of a millisecond.
+// (scripts/strip_balance.py). In 2D the strips stay uncut: two more phases would cost two more parallel regions in
+// every scatter pass of a step that takes a tenth of a millisecond.
 //
 // Which thread runs which bin does not change any bits, so the bins of a phase are dealt to the threads in contiguous
 // runs of about equal particle counts (not of equal bin counts: a body covers part of the grid).
@@ -112,7 +111,7 @@ struct StripSchedule {
   // fn(p) scatters particle p; called once per particle.
   template <typename Fn>
   void for_each(const Fn& fn) const {
-    for_each_strip([&](const int64_t* ps, int64_t count) {
+    for_each_bin([&](const int64_t* ps, int64_t count) {
       for (int64_t i = 0; i < count; ++i) fn(ps[i]);
     });
   }
@@ -121,7 +120,7 @@ struct StripSchedule {
   // consecutive blocks of Block (the last one part-filled), for kernels that work on a block at a time.
   template <int Block, typename Fn>
   void for_each_block(const Fn& fn) const {
-    for_each_strip([&](const int64_t* ps, int64_t count) {
+    for_each_bin([&](const int64_t* ps, int64_t count) {
       for (int64_t i = 0; i < count; i += Block) fn(ps + i, int(std::min<int64_t>(Block, count - i)));
     });
   }
@@ -141,7 +140,7 @@ struct StripSchedule {
     int64_t before = 0, t = 1;
     for (int64_t k = 0; k < count && t < tasks; ++k) {
       const int64_t size = start[bins[k] + 1] - start[bins[k]];
-      // Cut before bin k where its share t * total / tasks is nearer to `before` than to before + size.
+      // Cut t goes before bin k where t * total / tasks is nearer to `before` than to `before + size`.
       while (t < tasks && (2 * before + size) * tasks >= 2 * t * total) bounds[t++] = k;
       before += size;
     }
@@ -149,7 +148,7 @@ struct StripSchedule {
 
   // fn(ps, count) once per non-empty bin, with its particles in order; the phases and threads as described above.
   template <typename Fn>
-  void for_each_strip(const Fn& fn) const {
+  void for_each_bin(const Fn& fn) const {
     std::vector<int64_t> bins, bounds;
     const int64_t* n = layout.strips;
     for (int phase = 0; phase < (1 << layout.axes); ++phase) {
