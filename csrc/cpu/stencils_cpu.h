@@ -27,36 +27,52 @@ StripLayout grid_strips(const GridSpec<T, D>& g) {
 // Each particle's bin in grid_strips(g) (StripSchedule's input). `rows`, when given, receives the rows all stencils
 // touch (a min / max reduction: the same for any thread count).
 template <typename T, int D, int Order>
-std::vector<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
-                                  RowRange* rows = nullptr) {
+Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
+                                    RowRange* rows = nullptr) {
+  using Spline = BSpline<Order>;
+  constexpr int kWidth = Spline::kWidth;
   const StripLayout layout = grid_strips<T, D, Order>(g);
-  std::vector<int64_t> bin(n);
+  Uninitialized<int64_t> bin(n);
   std::atomic<int64_t> first_bad{n};
   std::atomic<int64_t> row_min{g.res[0]}, row_max{-1};
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
-    int64_t lo = g.res[0], hi = -1;
+    // The loop reads only locals: its stores to bin[] could alias the captured references, which the compiler would
+    // then load again for every particle. With strip_bin's constant axes: 7.0M -> 5.0M instructions for 30 steps of
+    // the peer 128² disk (callgrind).
+    const T* const xs = x;
+    int64_t* const out = bin.data();
+    const StripLayout cut = layout;
+    const T inv_dx = g.inv_dx, low = T(Spline::kLowMargin);
+    T origin[D], high[D];
+    int64_t res[D];
+    for (int a = 0; a < D; ++a) {
+      origin[a] = g.origin[a];
+      high[a] = T(g.res[a]) - T(Spline::kHighMargin);
+      res[a] = g.res[a];
+    }
+    int64_t lo = res[0], hi = -1, bad = n;
     for (int64_t p = begin; p < end; ++p) {
       // Only the bounds and the first stencil node: the weights are computed where they are used.
-      int64_t base[D] = {};
+      int64_t base[D];
       bool inside = true;
       for (int a = 0; a < D; ++a) {
-        const T xi = (x[p * D + a] - g.origin[a]) * g.inv_dx;
-        inside = inside && (xi >= T(BSpline<Order>::kLowMargin)) &&
-                 (xi < T(g.res[a]) - T(BSpline<Order>::kHighMargin));
-        if (!inside) break;
-        // The float test implies this; the integer test keeps the no-out-of-bounds guarantee independent of rounding.
-        const int64_t b = BSpline<Order>::base(xi);
-        inside = b >= 0 && b + BSpline<Order>::kWidth <= g.res[a];
+        const T xi = (xs[p * D + a] - origin[a]) * inv_dx;
+        const bool in_axis = xi >= low && xi < high[a];  // false for NaN
+        // The integer test keeps the no-out-of-bounds guarantee independent of rounding; the float test keeps the
+        // conversion defined (a NaN or huge xi is converted as `low`).
+        const int64_t b = Spline::base(in_axis ? xi : low);
+        inside = inside && in_axis && b >= 0 && b + kWidth <= res[a];
         base[a] = b;
       }
       if (!inside) {
-        record_first(first_bad, p);
+        bad = p < bad ? p : bad;
         for (int a = 0; a < D; ++a) base[a] = 0;
       }
-      bin[p] = strip_bin<BSpline<Order>::kWidth>(layout, base);
+      out[p] = strip_bin<D, kWidth>(cut, base);
       lo = base[0] < lo ? base[0] : lo;
       hi = base[0] > hi ? base[0] : hi;
     }
+    if (bad < n) record_first(first_bad, bad);
     if (rows != nullptr) {
       record_first(row_min, lo);
       int64_t cur = row_max.load();
@@ -68,7 +84,7 @@ std::vector<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g
   if (rows != nullptr) {
     // Every stencil lies inside the grid once status is ok, so hi <= res[0].
     rows->lo = n > 0 ? row_min.load() : 0;
-    rows->hi = n > 0 ? row_max.load() + BSpline<Order>::kWidth : 0;
+    rows->hi = n > 0 ? row_max.load() + kWidth : 0;
   }
   return bin;
 }

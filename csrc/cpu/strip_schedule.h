@@ -14,17 +14,22 @@
 //
 // Which thread runs which bin does not change any bits, so the bins of a phase are dealt to the threads in contiguous
 // runs of about equal particle counts (not of equal bin counts: a body covers part of the grid).
-// The binning itself is a stable counting sort, run in fixed chunks of particles in parallel for large inputs; its
-// result does not depend on the chunking.
+// The binning itself is a stable counting sort, run in chunks of particles in parallel (one chunk per thread or more);
+// its result does not depend on the chunking.
 #pragma once
 
 #include <algorithm>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "parallel_cpu.h"
 
 namespace mpmtorch {
+
+// The number of axes the schedule cuts a D-dimensional grid along: all three in 3D, axis 0 alone (strips) in 2D.
+template <int D>
+constexpr int kCutAxes = D == 3 ? 3 : 1;
 
 // How a grid is cut into the schedule's bins: strips[a] bins along each of the first `axes` axes (1 along the
 // others). Bin (i0, i1, i2) is (i0 * strips[1] + i1) * strips[2] + i2.
@@ -34,27 +39,44 @@ struct StripLayout {
   int64_t bins() const { return strips[0] * strips[1] * strips[2]; }
 };
 
-// The layout for a D-dimensional grid of `res` nodes per axis and stencils `Width` nodes wide: strips along axis 0
-// in 2D, bins cut along every axis in 3D.
+// The layout for a D-dimensional grid of `res` nodes per axis and stencils `Width` nodes wide.
 template <int D, int Width>
 StripLayout strip_layout(const int64_t* res) {
   StripLayout layout;
-  layout.axes = D == 3 ? 3 : 1;
+  layout.axes = kCutAxes<D>;
   for (int a = 0; a < layout.axes; ++a) layout.strips[a] = (res[a] + Width - 1) / Width;
   return layout;
 }
 
-// The bin of a stencil whose first node is base[0..D) (the divisions are by a compile-time constant: a division by a
-// variable cost the schedule most of its time).
-template <int Width>
+// The bin of a stencil whose first node is base[0..D), in strip_layout<D, Width>'s layout. The cut axes and the
+// divisor are compile-time constants: a division by a variable cost the schedule most of its time, and a loop over
+// the run-time layout.axes kept the 2D binning multiplying by strips[1] and strips[2] (both 1) for every particle.
+template <int D, int Width>
 inline int64_t strip_bin(const StripLayout& layout, const int64_t* base) {
-  int64_t bin = 0;
-  for (int a = 0; a < 3; ++a) bin = bin * layout.strips[a] + (a < layout.axes ? base[a] / Width : 0);
+  int64_t bin = base[0] / Width;
+  for (int a = 1; a < kCutAxes<D>; ++a) bin = bin * layout.strips[a] + base[a] / Width;
   return bin;
 }
 
+// n values left uninitialized, for buffers their owner writes in full before reading: std::vector<T>(n) would zero
+// them first on the calling thread, one more pass over memory that the other threads read or wrote last (perf of a
+// two-thread 128² forward: that memset of the schedule's order took 1.1% of all samples, 0.14% on one thread).
+template <typename T>
+class Uninitialized {
+ public:
+  explicit Uninitialized(int64_t n) : values_(new T[size_t(n)]) {}
+  T* data() { return values_.get(); }
+  const T* data() const { return values_.get(); }
+  T& operator[](int64_t i) { return values_[i]; }
+  const T& operator[](int64_t i) const { return values_[i]; }
+
+ private:
+  std::unique_ptr<T[]> values_;
+};
+
 struct StripSchedule {
-  // Inputs below 2 * kBinChunk particles are binned on the calling thread.
+  // The binning runs in parallel from this many particles (the threads' threshold, parallel_cpu.h), in one chunk per
+  // thread or in chunks of kBinChunk, whichever are more.
   static constexpr int64_t kBinChunk = 4096;
   // The parallel binning counts per chunk and bin; fewer chunks where that table would pass this many entries (a
   // 256³ grid has 614,125 bins: one chunk, where a million particles would have made 245 and a 1.2 GB table).
@@ -65,15 +87,16 @@ struct StripSchedule {
 
   StripLayout layout;
   std::vector<int64_t> start;  // [layout.bins() + 1] offsets into order
-  std::vector<int64_t> order;  // [N] particle indices sorted (stably) by bin
+  Uninitialized<int64_t> order;  // [N] particle indices sorted (stably) by bin
 
   // bin[p]: the bin of particle p's stencil, in [0, layout.bins()) (strip_bin).
-  StripSchedule(const int64_t* bin, int64_t n, const StripLayout& strips) : layout(strips) {
+  StripSchedule(const int64_t* bin, int64_t n, const StripLayout& strips) : layout(strips), order(n) {
     const int64_t bins = layout.bins();
     start.assign(bins + 1, 0);
-    order.resize(n);
     const int64_t most_chunks = std::max<int64_t>(1, kMaxCountEntries / std::max<int64_t>(1, bins));
-    const int64_t chunks = n < 2 * kBinChunk ? 1 : std::min((n + kBinChunk - 1) / kBinChunk, most_chunks);
+    const int64_t threads = n < min_particles_for_threads() ? 1 : op_threads();
+    const int64_t chunks =
+        threads == 1 ? 1 : std::min(std::max(threads, (n + kBinChunk - 1) / kBinChunk), most_chunks);
     const int64_t per_chunk = (n + chunks - 1) / chunks;
     if (chunks == 1) {
       for (int64_t p = 0; p < n; ++p) ++start[bin[p] + 1];

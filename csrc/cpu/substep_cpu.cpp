@@ -26,9 +26,12 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
-// Zeroing is split between threads only in chunks of this many values: a parallel region costs microseconds, more than
-// one memset of the rows a 64² disk touches (~1,400 nodes: 16 KB of mass and momentum).
-constexpr int64_t kZeroGrainValues = int64_t(1) << 16;
+// Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the rows it then
+// scatters to (the rows and the scatter's runs of bins both go in grid order), and the other core, which wrote half
+// of those lines in the last step, does not have to give them up to one thread zeroing them all. Two-thread 128²
+// forward (a traced build): two memsets on the calling thread, 1.0-3.8 us a step while the other thread waited; one
+// region of both threads, 1.7 us.
+constexpr int64_t kZeroGrainValues = int64_t(1) << 12;
 // Scratch grids up to this size are kept per thread between calls (no allocation or page faults per step); larger
 // ones are allocated per call and freed, so a large 3D grid is not held after the simulation.
 constexpr size_t kKeptScratchBytes = size_t(32) << 20;
@@ -66,11 +69,13 @@ struct NodeRange {
   NodeRange(const RowRange& rows, int64_t row_nodes) : begin(rows.lo * row_nodes), end(rows.hi * row_nodes) {}
 };
 
-template <typename T>
-void zero_nodes(T* a, const NodeRange& r, int64_t per_node) {
-  const int64_t grain = std::max<int64_t>(1, kZeroGrainValues / per_node);
+// Zeroes nodes r of a grid of scalars (`scalars`) and of one of D-vectors (`vectors`), in one parallel region.
+template <typename T, int D>
+void zero_nodes(T* scalars, T* vectors, const NodeRange& r) {
+  const int64_t grain = std::max<int64_t>(1, kZeroGrainValues / (1 + D));
   cpu_parallel_for(r.begin, r.end, grain, [&](int64_t begin, int64_t end) {
-    std::fill(a + begin * per_node, a + end * per_node, T(0));
+    if (scalars != nullptr) std::fill(scalars + begin, scalars + end, T(0));
+    std::fill(vectors + begin * D, vectors + end * D, T(0));
   });
 }
 
@@ -140,8 +145,7 @@ template <typename T, int D, int Order>
 void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress, const GridSpec<T, D>& g,
                 const GridUpdateParams<T, D>& gp, const StripSchedule& schedule, const NodeRange& nodes, T dt,
                 T* grid_mass, T* grid_mom, T* grid_v, Stencil<T, D, Order>* keep_stencils) {
-  zero_nodes(grid_mass, nodes, 1);
-  zero_nodes(grid_mom, nodes, D);
+  zero_nodes<T, D>(grid_mass, grid_mom, nodes);
   const T dinv = inertia_inv<T, D, Order>(g);
 #if defined(MPMTORCH_CPU_LANES)
   // The lanes keep no stencils (the lane passes after this build theirs again): a caller that wants them gets the
@@ -275,7 +279,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   // dL/dv' and dL/dC' (through x' and F' too; v' and C' are the forward's outputs, not recomputed), dL/dF, and the
   // G2P VJP, which scatters to the grid and gathers this particle's dL/dx in the same stencil loop.
   T* const grad_grid_v = grid_v + nodes * D;
-  zero_nodes(grad_grid_v, active, D);
+  zero_nodes<T, D>(nullptr, grad_grid_v, active);
 #if defined(MPMTORCH_CPU_LANES)
   if (lanes) {
     const G2PVjpLaneArgs<T, D> args{s.x, F, v_new, C_new, gxn, gvn, gCn, gFn, grid_v, grad_grid_v, gx, gF};
