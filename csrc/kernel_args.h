@@ -17,11 +17,11 @@
 
 namespace mpmtorch {
 
-// A kernel output shaped like t: uninitialised where backend B writes every element of its outputs
+// A kernel output shaped like t: uninitialised (B::empty_like) where backend B writes every element of its outputs
 // (B::kWritesEveryOutput), zeros otherwise.
 template <typename B>
 at::Tensor output_like(const at::Tensor& t) {
-  return B::kWritesEveryOutput ? at::empty_like(t) : at::zeros_like(t);
+  return B::kWritesEveryOutput ? B::empty_like(t) : at::zeros_like(t);
 }
 
 template <typename T, int D>

@@ -40,6 +40,7 @@ struct CudaBackend {
   static c10::cuda::CUDAGuard guard(const at::Tensor& t) { return c10::cuda::CUDAGuard(t.device()); }
   // The CUDA kernels skip out-of-grid particles and scatter with atomics: their outputs start from zeros.
   static constexpr bool kWritesEveryOutput = false;
+  static at::Tensor empty_like(const at::Tensor& t) { return at::empty_like(t); }
 
   // The device flag array [kNumFlags], every slot n ("no failure").
   static at::Tensor make_flags(const at::Tensor& like, int64_t n) {

@@ -194,7 +194,8 @@ struct SubstepOps {
     check_substep_inputs(op, x, v, C, F, stress, mass, vol, D);
     a.check(op, D);
     const auto guard = B::guard(x);
-    auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C), F_new = at::empty_like(F);
+    at::Tensor x_new = B::empty_like(x), v_new = B::empty_like(v), C_new = B::empty_like(C),
+               F_new = B::empty_like(F);
     if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
     dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
       using T = typename decltype(types)::scalar_t;
@@ -274,8 +275,8 @@ struct SubstepOps {
                      drag, mass_threshold, wall_kind, wall_band, clamp, tiles);
     } else {
       const auto guard = B::guard(x);
-      auto x_new = at::empty_like(x), v_new = at::empty_like(v), C_new = at::empty_like(C),
-           F_new = at::empty_like(F);
+      at::Tensor x_new = B::empty_like(x), v_new = B::empty_like(v), C_new = B::empty_like(C),
+                 F_new = B::empty_like(F);
       if (x.size(0) == 0) return {x_new, v_new, C_new, F_new};
       dispatch_kernel(op, D, order, x.scalar_type(), [&](auto types) {
         using T = typename decltype(types)::scalar_t;
