@@ -2,6 +2,7 @@
 // first particle that does not as a Status) and records each particle's bin of the strip schedule.
 #pragma once
 
+#include <algorithm>
 #include <atomic>
 #include <vector>
 
@@ -12,11 +13,54 @@
 
 namespace mpmtorch {
 
-// The grid rows (axis 0) the stencils of a set of particles touch: [lo, hi). Nodes outside it are never read by the
-// particles' gathers, so the kernels may leave them unzeroed and skip their grid update.
-struct RowRange {
-  int64_t lo = 0, hi = 0;
+// The box of grid nodes the stencils of a set of particles touch: [lo[a], hi[a]) along each axis a < D. Nodes
+// outside it are never read by the particles' gathers, so the kernels may leave them unzeroed and skip their grid
+// update. Until session 11 this was a range of rows (axis 0) only; a body covering part of the other axes left the
+// kernels zeroing and updating whole rows of nodes no stencil touches.
+template <int D>
+struct NodeBox {
+  int64_t lo[D] = {}, hi[D] = {};
+  int64_t res[D] = {};  // the grid's nodes per axis
+
+  // The box as lines of nodes along the last axis (contiguous in memory): lines() of them, line_length() nodes each.
+  int64_t line_length() const { return hi[D - 1] - lo[D - 1]; }
+  int64_t lines() const {
+    int64_t count = 1;
+    for (int a = 0; a + 1 < D; ++a) count *= hi[a] - lo[a];
+    return count;
+  }
+  // The index of the first node of line k (k in [0, lines())).
+  int64_t line_start(int64_t k) const {
+    int64_t node = 0;
+    for (int a = D - 2; a >= 0; --a) {
+      const int64_t extent = hi[a] - lo[a];
+      node += (lo[a] + k % extent) * stride(a);
+      k /= extent;
+    }
+    return node + lo[D - 1];
+  }
+
+ private:
+  int64_t stride(int a) const {
+    int64_t st = 1;
+    for (int b = a + 1; b < D; ++b) st *= res[b];
+    return st;
+  }
 };
+
+// fn(begin, end) for contiguous spans of node indices covering `box` once, in parallel in chunks of about `grain`
+// nodes (whole lines).
+template <int D, typename Fn>
+void for_each_node_span(const NodeBox<D>& box, int64_t grain, const Fn& fn) {
+  const int64_t length = box.line_length(), lines = length > 0 ? box.lines() : 0;
+  cpu_parallel_for(0, lines, std::max<int64_t>(1, grain / std::max<int64_t>(1, length)),
+                   [&](int64_t begin, int64_t end) {
+                     for (int64_t k = begin; k < end; ++k) {
+                       const int64_t first = box.line_start(k);
+                       fn(first, first + length);
+                     }
+                   });
+}
 
 // The strip schedule's layout of a grid for stencils of order Order.
 template <typename T, int D, int Order>
@@ -24,17 +68,21 @@ StripLayout grid_strips(const GridSpec<T, D>& g) {
   return strip_layout<D, BSpline<Order>::kWidth>(g.res);
 }
 
-// Each particle's bin in grid_strips(g) (StripSchedule's input). `rows`, when given, receives the rows all stencils
-// touch (a min / max reduction: the same for any thread count).
+// Each particle's bin in grid_strips(g) (StripSchedule's input). `box`, when given, receives the box of nodes all
+// stencils touch (a min / max reduction: the same for any thread count).
 template <typename T, int D, int Order>
 Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
-                                    RowRange* rows = nullptr) {
+                                    NodeBox<D>* box = nullptr) {
   using Spline = BSpline<Order>;
   constexpr int kWidth = Spline::kWidth;
   const StripLayout layout = grid_strips<T, D, Order>(g);
   Uninitialized<int64_t> bin(n);
   std::atomic<int64_t> first_bad{n};
-  std::atomic<int64_t> row_min{g.res[0]}, row_max{-1};
+  std::atomic<int64_t> base_min[D], base_max[D];
+  for (int a = 0; a < D; ++a) {
+    base_min[a] = g.res[a];
+    base_max[a] = -1;
+  }
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
     // The loop reads only locals: its stores to bin[] could alias the captured references, which the compiler would
     // then load again for every particle. With strip_bin's constant axes: 7.0M -> 5.0M instructions for 30 steps of
@@ -50,7 +98,11 @@ Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>&
       high[a] = T(g.res[a]) - T(Spline::kHighMargin);
       res[a] = g.res[a];
     }
-    int64_t lo = res[0], hi = -1, bad = n;
+    int64_t lo[D], hi[D], bad = n;
+    for (int a = 0; a < D; ++a) {
+      lo[a] = res[a];
+      hi[a] = -1;
+    }
     for (int64_t p = begin; p < end; ++p) {
       // Only the bounds and the first stencil node: the weights are computed where they are used.
       int64_t base[D];
@@ -69,22 +121,29 @@ Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>&
         for (int a = 0; a < D; ++a) base[a] = 0;
       }
       out[p] = strip_bin<D, kWidth>(cut, base);
-      lo = base[0] < lo ? base[0] : lo;
-      hi = base[0] > hi ? base[0] : hi;
+      for (int a = 0; a < D; ++a) {
+        lo[a] = base[a] < lo[a] ? base[a] : lo[a];
+        hi[a] = base[a] > hi[a] ? base[a] : hi[a];
+      }
     }
     if (bad < n) record_first(first_bad, bad);
-    if (rows != nullptr) {
-      record_first(row_min, lo);
-      int64_t cur = row_max.load();
-      while (hi > cur && !row_max.compare_exchange_weak(cur, hi)) {
+    if (box != nullptr) {
+      for (int a = 0; a < D; ++a) {
+        record_first(base_min[a], lo[a]);
+        int64_t cur = base_max[a].load();
+        while (hi[a] > cur && !base_max[a].compare_exchange_weak(cur, hi[a])) {
+        }
       }
     }
   });
   status = first_bad.load() < n ? outside_status<T, D>(x, first_bad.load()) : Status{};
-  if (rows != nullptr) {
-    // Every stencil lies inside the grid once status is ok, so hi <= res[0].
-    rows->lo = n > 0 ? row_min.load() : 0;
-    rows->hi = n > 0 ? row_max.load() + kWidth : 0;
+  if (box != nullptr) {
+    // Every stencil lies inside the grid once status is ok, so hi[a] <= res[a].
+    for (int a = 0; a < D; ++a) {
+      box->res[a] = g.res[a];
+      box->lo[a] = n > 0 ? base_min[a].load() : 0;
+      box->hi[a] = n > 0 ? base_max[a].load() + kWidth : 0;
+    }
   }
   return bin;
 }

@@ -26,8 +26,8 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
-// Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the rows it then
-// scatters to (the rows and the scatter's runs of bins both go in grid order), and the other core, which wrote half
+// Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the nodes it then
+// scatters to (the box's lines and the scatter's runs of bins both go in grid order), and the other core, which wrote half
 // of those lines in the last step, does not have to give them up to one thread zeroing them all. Two-thread 128²
 // forward (a traced build): two memsets on the calling thread, 1.0-3.8 us a step while the other thread waited; one
 // region of both threads, 1.7 us.
@@ -37,8 +37,8 @@ constexpr int64_t kZeroGrainValues = int64_t(1) << 12;
 constexpr size_t kKeptScratchBytes = size_t(32) << 20;
 
 // Per-call scratch memory (the grids, the stencils), reused between calls on the same thread. Its contents are
-// unspecified: the kernels zero and write only the grid rows the particles' stencils touch (RowRange), which are the
-// only ones they read, and write each particle's stencil before reading it.
+// unspecified: the kernels zero and write only the box of grid nodes the particles' stencils touch (NodeBox), the
+// only nodes they read, and write each particle's stencil before reading it.
 template <typename T>
 class Scratch {
  public:
@@ -63,17 +63,11 @@ class Scratch {
   T* data_ = nullptr;
 };
 
-// Nodes [begin, end) of the rows in `rows`, for a grid whose node count per row (axis 0) is `row_nodes`.
-struct NodeRange {
-  int64_t begin, end;
-  NodeRange(const RowRange& rows, int64_t row_nodes) : begin(rows.lo * row_nodes), end(rows.hi * row_nodes) {}
-};
-
-// Zeroes nodes r of a grid of scalars (`scalars`) and of one of D-vectors (`vectors`), in one parallel region.
+// Zeroes the nodes of `box` in a grid of scalars (`scalars`, may be null) and one of D-vectors (`vectors`), in one
+// parallel region.
 template <typename T, int D>
-void zero_nodes(T* scalars, T* vectors, const NodeRange& r) {
-  const int64_t grain = std::max<int64_t>(1, kZeroGrainValues / (1 + D));
-  cpu_parallel_for(r.begin, r.end, grain, [&](int64_t begin, int64_t end) {
+void zero_nodes(T* scalars, T* vectors, const NodeBox<D>& box) {
+  for_each_node_span(box, std::max<int64_t>(1, kZeroGrainValues / (1 + D)), [&](int64_t begin, int64_t end) {
     if (scalars != nullptr) std::fill(scalars + begin, scalars + end, T(0));
     std::fill(vectors + begin * D, vectors + end * D, T(0));
   });
@@ -139,11 +133,11 @@ struct StressSource {
 };
 
 // P2G and grid update into scratch grids; shared by the forward and the backward (which recomputes them). Only the
-// nodes in `nodes` (the rows the stencils touch) are zeroed and updated. `keep_stencils`, where given, receives each
+// nodes in `nodes` (the box the stencils touch) are zeroed and updated. `keep_stencils`, where given, receives each
 // particle's stencil, for later passes over the same positions to read instead of building it again.
 template <typename T, int D, int Order>
 void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress, const GridSpec<T, D>& g,
-                const GridUpdateParams<T, D>& gp, const StripSchedule& schedule, const NodeRange& nodes, T dt,
+                const GridUpdateParams<T, D>& gp, const StripSchedule& schedule, const NodeBox<D>& nodes, T dt,
                 T* grid_mass, T* grid_mom, T* grid_v, Stencil<T, D, Order>* keep_stencils) {
   zero_nodes<T, D>(grid_mass, grid_mom, nodes);
   const T dinv = inertia_inv<T, D, Order>(g);
@@ -170,7 +164,7 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
       p2g_particle(st, g, s.m[p], Vec<T, D>::load(s.v + p * D), A, grid_mass, grid_mom, PlainAdd{});
     });
   }
-  cpu_parallel_for(nodes.begin, nodes.end, kNodeGrain, [&](int64_t begin, int64_t end) {
+  for_each_node_span(nodes, kNodeGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i)
       grid_update_node(gp, i, grid_mass[i], Vec<T, D>::load(grid_mom + i * D)).store(grid_v + i * D);
   });
@@ -183,12 +177,11 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
                        const SubstepOutputs<T, D>& out) {
   T *x_new = out.x, *v_new = out.v, *C_new = out.C, *F_new = out.F;
   Status st;
-  RowRange touched;
-  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &touched);
+  NodeBox<D> active;
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
   if (!st.ok()) return st;
   const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
-  const NodeRange active(touched, nodes / g.res[0]);
   const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D));
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
@@ -246,12 +239,11 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   const T *gxn = gin.x, *gvn = gin.v, *gCn = gin.C, *gFn = gin.F;
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
   Status st;
-  RowRange touched;
-  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &touched);
+  NodeBox<D> active;
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
   if (!st.ok()) return st;
   const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
-  const NodeRange active(touched, nodes / g.res[0]);
   const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;
   const Scratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
   T* const grid_mass = scratch.data();
@@ -310,7 +302,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   });
   T* const grad_grid_mass = grad_grid_v + nodes * D;
   T* const grad_grid_mom = grad_grid_mass + nodes;
-  cpu_parallel_for(active.begin, active.end, kNodeGrain, [&](int64_t begin, int64_t end) {
+  for_each_node_span(active, kNodeGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       Vec<T, D> gmom;
       grid_update_node_vjp(gp, i, grid_mass[i], Vec<T, D>::load(grid_mom + i * D),
