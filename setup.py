@@ -21,6 +21,9 @@ Environment:
   MPMTORCH_IDENTICAL_LEVELS=1  compile every level with -ffp-contract=off and without the SIMD lanes
                            (csrc/cpu/lanes.h): all levels then give the same bits on the same input, running the
                            scalar loops (the baseline level is ~2x slower than avx2: README, CPU kernel levels)
+  MPMTORCH_TRACE_REGIONS=1 time the CPU kernels' parallel regions per thread (csrc/cpu/region_trace.h): the
+                           build then writes its events to the file MPMTORCH_TRACE_FILE names at process exit, for
+                           scripts/region_trace.py; a build without it compiles no tracing at all
   MPMTORCH_SDIST=1         set by the build backend for sdists: metadata and sources only, no torch needed
 
 CPU kernels. _C (the op schema, the autograd, the CUDA kernels) is built for the compiler's baseline target. The CPU
@@ -148,11 +151,12 @@ def _cpu_kernel_extension(level: str, include_dirs: list):
     # (csrc/cpu/lanes.h) are left out then too, so that promise does not rest on their operation order.
     identical = (["-ffp-contract=off", "-DMPMTORCH_IDENTICAL_LEVELS"]
                  if os.environ.get("MPMTORCH_IDENTICAL_LEVELS") == "1" else [])
+    traced = ["-DMPMTORCH_TRACE_REGIONS"] if os.environ.get("MPMTORCH_TRACE_REGIONS") == "1" else []
     return CppExtension(
         f"mpmtorch._cpu_{level}",
         _level_sources(level),
         include_dirs=include_dirs,
-        extra_compile_args={"cxx": _opt_flags() + ["-fvisibility=hidden", "-fopenmp"] + identical
+        extra_compile_args={"cxx": _opt_flags() + ["-fvisibility=hidden", "-fopenmp"] + identical + traced
                             + CPU_LEVEL_FLAGS[level]},
         # torch's libgomp.so.1 is already loaded when this library is, so the process keeps one OpenMP runtime.
         extra_link_args=["-fopenmp"],

@@ -6,6 +6,8 @@
 #include <cstdint>
 #include <cstdlib>
 
+#include "region_trace.h"
+
 namespace mpmtorch {
 
 // An op over fewer particles than this runs all its loops on the calling thread, whatever torch.get_num_threads()
@@ -34,14 +36,34 @@ inline bool& serial_op() {
 }
 }  // namespace detail
 
-// at::parallel_for, or f(begin, end) on this thread inside an op too small for threads (SerialBelow).
+// at::parallel_for, or f(begin, end) on this thread inside an op too small for threads (SerialBelow). `site` names
+// the region in a traced build (region_trace.h).
 template <typename F>
-inline void cpu_parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) {
-  if (!detail::serial_op()) {
-    at::parallel_for(begin, end, grain, f);
-  } else if (begin < end) {
-    f(begin, end);
+inline void cpu_parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f,
+                             TraceSite site = TraceSite::here()) {
+  const auto run = [&](int64_t b, int64_t e) {
+    if (detail::serial_op()) {
+      if (b < e) f(b, e);
+    } else {
+      at::parallel_for(b, e, grain, f);
+    }
+  };
+  if (!trace::on()) {
+    run(begin, end);
+    return;
   }
+  const int64_t region = trace::start();
+  const auto traced = [&](int64_t b, int64_t e) {
+    const int64_t work = trace::start();
+    f(b, e);
+    trace::add(trace::kThreadWork, site, work);
+  };
+  if (detail::serial_op()) {
+    if (begin < end) traced(begin, end);
+  } else {
+    at::parallel_for(begin, end, grain, traced);
+  }
+  trace::add(trace::kRegion, site, region);
 }
 
 // The threads an op's loops may use: 1 inside a small op, else torch's intra-op thread count.

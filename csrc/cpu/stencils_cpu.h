@@ -51,15 +51,17 @@ struct NodeBox {
 // fn(begin, end) for contiguous spans of node indices covering `box` once, in parallel in chunks of about `grain`
 // nodes (whole lines).
 template <int D, typename Fn>
-void for_each_node_span(const NodeBox<D>& box, int64_t grain, const Fn& fn) {
+void for_each_node_span(const NodeBox<D>& box, int64_t grain, const Fn& fn, TraceSite site = TraceSite::here()) {
   const int64_t length = box.line_length(), lines = length > 0 ? box.lines() : 0;
-  cpu_parallel_for(0, lines, std::max<int64_t>(1, grain / std::max<int64_t>(1, length)),
-                   [&](int64_t begin, int64_t end) {
-                     for (int64_t k = begin; k < end; ++k) {
-                       const int64_t first = box.line_start(k);
-                       fn(first, first + length);
-                     }
-                   });
+  cpu_parallel_for(
+      0, lines, std::max<int64_t>(1, grain / std::max<int64_t>(1, length)),
+      [&](int64_t begin, int64_t end) {
+        for (int64_t k = begin; k < end; ++k) {
+          const int64_t first = box.line_start(k);
+          fn(first, first + length);
+        }
+      },
+      site);
 }
 
 // The strip schedule's layout of a grid for stencils of order Order.

@@ -133,19 +133,19 @@ struct StripSchedule {
 
   // fn(p) scatters particle p; called once per particle.
   template <typename Fn>
-  void for_each(const Fn& fn) const {
+  void for_each(const Fn& fn, TraceSite site = TraceSite::here()) const {
     for_each_bin([&](const int64_t* ps, int64_t count) {
       for (int64_t i = 0; i < count; ++i) fn(ps[i]);
-    });
+    }, site);
   }
 
   // fn(ps, count) scatters the particles ps[0..count) in that order, 1 <= count <= Block: a bin's particles in
   // consecutive blocks of Block (the last one part-filled), for kernels that work on a block at a time.
   template <int Block, typename Fn>
-  void for_each_block(const Fn& fn) const {
+  void for_each_block(const Fn& fn, TraceSite site = TraceSite::here()) const {
     for_each_bin([&](const int64_t* ps, int64_t count) {
       for (int64_t i = 0; i < count; i += Block) fn(ps + i, int(std::min<int64_t>(Block, count - i)));
-    });
+    }, site);
   }
 
  private:
@@ -171,7 +171,7 @@ struct StripSchedule {
 
   // fn(ps, count) once per non-empty bin, with its particles in order; the phases and threads as described above.
   template <typename Fn>
-  void for_each_bin(const Fn& fn) const {
+  void for_each_bin(const Fn& fn, TraceSite site) const {
     std::vector<int64_t> bins, bounds;
     const int64_t* n = layout.strips;
     for (int phase = 0; phase < (1 << layout.axes); ++phase) {
@@ -205,7 +205,7 @@ struct StripSchedule {
             fn(order.data() + start[b], start[b + 1] - start[b]);
           }
         }
-      });
+      }, site);
     }
   }
 };

@@ -176,6 +176,7 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
                        const GridSpec<T, D>& g, const GridUpdateParams<T, D>& gp, T dt, bool clamp,
                        const SubstepOutputs<T, D>& out) {
   T *x_new = out.x, *v_new = out.v, *C_new = out.C, *F_new = out.F;
+  const trace::Span span(trace::kForward, "substep_forward");
   Status st;
   NodeBox<D> active;
   const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
@@ -238,6 +239,7 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
                              const P2GGrads<T, D>& out, T* gF, const ElasticGrads<T>& elastic_grads) {
   const T *gxn = gin.x, *gvn = gin.v, *gCn = gin.C, *gFn = gin.F;
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
+  const trace::Span span(trace::kBackward, "substep_backward");
   Status st;
   NodeBox<D> active;
   const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
