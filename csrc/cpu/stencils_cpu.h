@@ -87,7 +87,7 @@ Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>&
   }
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
     // The loop reads only locals: its stores to bin[] could alias the captured references, which the compiler would
-    // then load again for every particle. With strip_bin's constant axes: 7.0M -> 5.0M instructions for 30 steps of
+    // then load again for every particle. With strip_bin's constant axes: 7.0M -> 5.5M instructions for 30 steps of
     // the peer 128² disk (callgrind).
     const T* const xs = x;
     int64_t* const out = bin.data();

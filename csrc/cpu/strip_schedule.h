@@ -75,8 +75,8 @@ class Uninitialized {
 };
 
 struct StripSchedule {
-  // The binning runs in parallel from this many particles (the threads' threshold, parallel_cpu.h), in one chunk per
-  // thread or in chunks of kBinChunk, whichever are more.
+  // The binning runs in parallel from min_particles_for_threads() particles (parallel_cpu.h), in one chunk per thread
+  // or in chunks of kBinChunk particles, whichever are more.
   static constexpr int64_t kBinChunk = 4096;
   // The parallel binning counts per chunk and bin; fewer chunks where that table would pass this many entries (a
   // 256³ grid has 614,125 bins: one chunk, where a million particles would have made 245 and a 1.2 GB table).

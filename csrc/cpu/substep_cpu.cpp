@@ -26,11 +26,11 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
-// Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the nodes it then
-// scatters to (the box's lines and the scatter's runs of bins both go in grid order), and the other core, which wrote half
-// of those lines in the last step, does not have to give them up to one thread zeroing them all. Two-thread 128²
-// forward (a traced build): two memsets on the calling thread, 1.0-3.8 us a step while the other thread waited; one
-// region of both threads, 1.7 us.
+// Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the nodes it
+// then scatters to (the box's lines and the scatter's runs of bins both go in grid order), and the other core, which
+// wrote half of those lines in the last step, does not have to give them up to one thread zeroing them all.
+// Two-thread 128² forward (a traced build): two memsets on the calling thread, 1.0-3.8 us a step while the other
+// thread waited; one region of both threads, 1.5-1.7 us.
 constexpr int64_t kZeroGrainValues = int64_t(1) << 12;
 // Scratch grids up to this size are kept per thread between calls (no allocation or page faults per step); larger
 // ones are allocated per call and freed, so a large 3D grid is not held after the simulation.
