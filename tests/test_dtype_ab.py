@@ -1,0 +1,33 @@
+"""scripts/dtype_ab.py: the in-process float64 / float32 A/B of the peer disk (README, Speed)."""
+
+import importlib.util
+import os
+import sys
+
+import pytest
+
+SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "scripts", "dtype_ab.py")
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("dtype_ab", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["dtype_ab"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_it_times_both_dtypes_in_alternated_rounds():
+    ab = load_script()
+    times = ab.measure(grid=16, rounds=2, threads=1, steps=5)
+    assert set(times) == {(d, m) for d in ("float32", "float64") for m in ("fwd", "fb")}
+    for values in times.values():
+        assert len(values) == 2 and all(v > 0 for v in values)
+
+
+def test_bad_arguments_are_refused_with_a_sentence(capsys):
+    ab = load_script()
+    with pytest.raises(SystemExit) as exit_info:
+        ab.main(["--grid", "4"])
+    assert exit_info.value.code == 2
+    assert "--grid must be >= 16" in capsys.readouterr().err
