@@ -41,28 +41,23 @@ inline bool& serial_op() {
 template <typename F>
 inline void cpu_parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f,
                              TraceSite site = TraceSite::here()) {
-  const auto run = [&](int64_t b, int64_t e) {
-    if (detail::serial_op()) {
-      if (b < e) f(b, e);
-    } else {
-      at::parallel_for(b, e, grain, f);
+  const auto run = [&](const auto& body) {
+    if (!detail::serial_op()) {
+      at::parallel_for(begin, end, grain, body);
+    } else if (begin < end) {
+      body(begin, end);
     }
   };
   if (!trace::on()) {
-    run(begin, end);
+    run(f);
     return;
   }
   const int64_t region = trace::start();
-  const auto traced = [&](int64_t b, int64_t e) {
+  run([&](int64_t b, int64_t e) {
     const int64_t work = trace::start();
     f(b, e);
     trace::add(trace::kThreadWork, site, work);
-  };
-  if (detail::serial_op()) {
-    if (begin < end) traced(begin, end);
-  } else {
-    at::parallel_for(begin, end, grain, traced);
-  }
+  });
   trace::add(trace::kRegion, site, region);
 }
 

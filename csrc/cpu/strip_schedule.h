@@ -75,8 +75,8 @@ class Uninitialized {
 };
 
 struct StripSchedule {
-  // The binning runs in parallel from min_particles_for_threads() particles (parallel_cpu.h), in one chunk per thread
-  // or in chunks of kBinChunk particles, whichever are more.
+  // The binning runs on op_threads() threads (1 inside an op below min_particles_for_threads(), parallel_cpu.h), in
+  // one chunk per thread or in chunks of kBinChunk particles, whichever are more.
   static constexpr int64_t kBinChunk = 4096;
   // The parallel binning counts per chunk and bin; fewer chunks where that table would pass this many entries (a
   // 256³ grid has 614,125 bins: one chunk, where a million particles would have made 245 and a 1.2 GB table).
@@ -94,7 +94,7 @@ struct StripSchedule {
     const int64_t bins = layout.bins();
     start.assign(bins + 1, 0);
     const int64_t most_chunks = std::max<int64_t>(1, kMaxCountEntries / std::max<int64_t>(1, bins));
-    const int64_t threads = n < min_particles_for_threads() ? 1 : op_threads();
+    const int64_t threads = op_threads();
     const int64_t chunks =
         threads == 1 ? 1 : std::min(std::max(threads, (n + kBinChunk - 1) / kBinChunk), most_chunks);
     const int64_t per_chunk = (n + chunks - 1) / chunks;
