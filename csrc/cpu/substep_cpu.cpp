@@ -1,7 +1,8 @@
 // CPU kernels of the fused substep ops (P2G -> grid update -> G2P -> advection and F update) and their backward ops.
 // The backward recomputes the grid from the saved particle state instead of storing it (DESIGN.md, memory model).
 // substep reads each particle's Kirchhoff stress from a tensor; substep_elastic evaluates the built-in material of F
-// inside P2G (and its VJP inside the P2G VJP), so a step is one op and one autograd node and saves no stress.
+// in the kernel (into a scratch buffer before P2G, its VJP inside the P2G VJP), so a step is one op and one autograd
+// node and saves no stress.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <torch/library.h>
@@ -26,6 +27,7 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
+constexpr int64_t kStressGrain = 1024;  // particles, for the built-in stress evaluated before the lane passes' P2G
 // Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the nodes it
 // then scatters to (the box's lines and the scatter's runs of bins both go in grid order), and the other core, which
 // wrote half of those lines in the last step, does not have to give them up to one thread zeroing them all.
@@ -75,7 +77,8 @@ void zero_nodes(T* scalars, T* vectors, const NodeBox<D>& box) {
 
 // Where a substep's Kirchhoff stress comes from: the stress tensor (substep: ParticleInputs::tau), or the built-in
 // material of F evaluated here (substep_elastic: `elastic`). `keep`, where given, receives each particle's stress (the
-// backward reuses it in the P2G VJP instead of evaluating a 3D polar decomposition twice).
+// lane passes' P2G gathers it from there; the backward reuses it in the P2G VJP instead of evaluating a 3D polar
+// decomposition twice).
 template <typename T, int D>
 struct StressSource {
   const T* tau = nullptr;
@@ -96,29 +99,27 @@ struct StressSource {
     return t;
   }
 #if defined(MPMTORCH_CPU_LANES)
-  // The stress of a block of particles for the lane passes (transfer_lanes.h; `particle`: ps[0..count) as lanes):
-  // gathered from tau; evaluated in lanes for a block all of fixed-corotated material (the common body); otherwise
-  // at(p) per particle.
-  Mat<Lanes<T>, D> lanes(const LaneIndex<T>& particle, const int64_t* ps, int count) const {
-    using L = Lanes<T>;
-    Mat<L, D> t;
-    if (elastic == nullptr) return gather_mat<D>(tau, particle);
-    if (all_fixed_corotated(elastic->material, ps, count)) {
-      t = fixed_corotated_stress(gather_mat<D>(F, particle), L::gather(elastic->mu, particle),
-                                 L::gather(elastic->lam, particle));
-      if (keep != nullptr)
-        for (int l = 0; l < count; ++l)
-          for (int e = 0; e < D * D; ++e) keep[ps[l] * D * D + e] = t.m[e / D][e % D].v[l];
-      return t;
-    }
-    alignas(64) T lane_values[D * D][L::N];
-    for (int l = 0; l < L::N; ++l) {
-      const Mat<T, D> one = l < count ? at(ps[l]) : Mat<T, D>::zero();
-      for (int e = 0; e < D * D; ++e) lane_values[e][l] = one.m[e / D][e % D];
-    }
-    for (int a = 0; a < D; ++a)
-      for (int b = 0; b < D; ++b) t.m[a][b] = L(LaneRegs<T>::load(lane_values[a * D + b]));
-    return t;
+  // The stress for the lane passes' P2G, which gathers it as it gathers a stress tensor: tau itself, or every
+  // particle's built-in stress evaluated into `keep` first, in blocks of consecutive particles (fixed by the index, so
+  // the bits do not depend on the thread count): a block all of fixed-corotated material in lanes, any other block
+  // per particle. Evaluated inside P2G's blocks instead (through session 11), the stress ran on the schedule's blocks,
+  // stored `keep` one value at a time and lengthened the P2G loop; this pass measured 2-9% faster float64 steps
+  // (scripts/dtype_ab.py's peer disk, the two alternated in one process), float32 0-3%.
+  const T* evaluate_for_lanes(int64_t n) const {
+    if (elastic == nullptr) return tau;
+    constexpr int64_t N = Lanes<T>::N;
+    cpu_parallel_for(0, (n + N - 1) / N, kStressGrain / N, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        const int64_t p0 = b * N;
+        const int count = int(std::min<int64_t>(N, n - p0));
+        if (all_fixed_corotated(elastic->material, p0, count)) {
+          fixed_corotated_stress_block<T, D>(F, elastic->mu, elastic->lam, p0, count, keep);
+          continue;
+        }
+        for (int64_t p = p0; p < p0 + count; ++p) at(p);  // at() stores to keep
+      }
+    });
+    return keep;
   }
 #endif
   // The status of an undefined built-in stress, as the stress op reports it (csrc/cpu/material_cpu.cpp).
@@ -146,8 +147,9 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
   // scalar loop.
   if (lanes_fit<T, D>(s.n, g.num_nodes()) && keep_stencils == nullptr) {
     const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol};
-    const auto stress_of = [&](const LaneIndex<T>& particle, const int64_t* ps, int count) {
-      return stress.lanes(particle, ps, count);
+    const T* const tau = stress.evaluate_for_lanes(s.n);
+    const auto stress_of = [tau](const LaneIndex<T>& particle, const int64_t*, int) {
+      return gather_mat<D>(tau, particle);
     };
     schedule.for_each_block<Lanes<T>::N>([&](const int64_t* ps, int count) {
       p2g_block<T, D, Order>(ps, count, lanes, stress_of, g, dt, dinv, grid_mass, grid_mom);
@@ -183,12 +185,19 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   if (!st.ok()) return st;
   const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
-  const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D));
+#if defined(MPMTORCH_CPU_LANES)
+  const bool lanes = lanes_fit<T, D>(s.n, nodes);
+#else
+  const bool lanes = false;
+#endif
+  // The lane passes evaluate the built-in stress into a buffer before P2G (StressSource::evaluate_for_lanes).
+  const bool stress_buffer = elastic != nullptr && lanes;
+  const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D) + (stress_buffer ? size_t(s.n) * D * D : 0));
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
   std::atomic<int64_t> first_undefined{s.n};
-  const StressSource<T, D> stress{s.tau, elastic, F, nullptr, &first_undefined};
+  const StressSource<T, D> stress{s.tau, elastic, F, stress_buffer ? grid_v + nodes * D : nullptr, &first_undefined};
   // The G2P pass below builds each stencil again: keeping them from P2G measured more instructions in the forward
   // (storing and reloading a stencil costs more than building it once more); the backward's two later passes gain.
   build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, nullptr);
@@ -199,11 +208,11 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   const ClampBox<T, D, Order> box(g);
   std::atomic<int64_t> first_bad{s.n};
 #if defined(MPMTORCH_CPU_LANES)
-  if (lanes_fit<T, D>(s.n, nodes)) {
+  if (lanes) {
     constexpr int64_t N = Lanes<T>::N;
-    const G2PLaneArgs<T, D> lanes{s.n, s.x, F, grid_v, x_new, v_new, C_new, F_new};
+    const G2PLaneArgs<T, D> args{s.n, s.x, F, grid_v, x_new, v_new, C_new, F_new};
     cpu_parallel_for(0, (s.n + N - 1) / N, kParticleGrain / N, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) g2p_advect_block<T, D, Order>(b, lanes, g, dinv, dt, clamp, box, first_bad);
+      for (int64_t b = begin; b < end; ++b) g2p_advect_block<T, D, Order>(b, args, g, dinv, dt, clamp, box, first_bad);
     });
   } else  // NOLINT(readability/braces): the scalar loop below is the other branch
 #endif

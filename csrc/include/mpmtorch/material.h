@@ -25,16 +25,20 @@ MPM_HOST_DEVICE typename ScalarOf<T>::type rotation_singular_eps() {
   return sizeof(S) == 4 ? S(1e-6) : S(1e-12);
 }
 
-// 2D closest rotation of F: R = [[c, -s], [s, c]] with (c, s) = (a, b) / r, a = F00 + F11, b = F10 - F01.
+// 2D closest rotation of F: R = [[c, -s], [s, c]] with (c, s) = (a, b) / r, a = F00 + F11, b = F10 - F01; also
+// 1 / r for the VJP. One division, not two: a / r and b / r were two divisions on the same r (the compiler may not
+// turn them into one without fast-math), and in float64 lanes the divisions and the square root set the stress's
+// pace (a double divide handles 4 lanes where a float one handles 8). a * (1 / r) is within one ulp of a / r.
 template <typename T>
-MPM_HOST_DEVICE void closest_rotation_2d(const Mat<T, 2>& F, T& c, T& s, T& r) {
+MPM_HOST_DEVICE void closest_rotation_2d(const Mat<T, 2>& F, T& c, T& s, T& r, T& inv_r) {
   const T a = F.m[0][0] + F.m[1][1];
   const T b = F.m[1][0] - F.m[0][1];
   r = mpm_sqrt(a * a + b * b);
+  inv_r = T(1) / r;  // inf where r = 0: the selects below (and the VJP's) drop what it makes
   // A select, not a branch, so that a block of particles in SIMD lanes (csrc/cpu/lanes.h) runs it too.
   const auto regular = r > rotation_singular_eps<T>();
-  c = mpm_select(regular, a / r, T(1));
-  s = mpm_select(regular, b / r, T(0));
+  c = mpm_select(regular, a * inv_r, T(1));
+  s = mpm_select(regular, b * inv_r, T(0));
 }
 
 template <typename T>
@@ -58,8 +62,8 @@ MPM_HOST_DEVICE T det_2d(const Mat<T, 2>& F) {
 template <typename T>
 MPM_HOST_DEVICE Mat<T, 2> fixed_corotated_stress_2d(const Mat<T, 2>& F, T mu, T lam) {
   const T J = det_2d(F);
-  T c, s, r;
-  closest_rotation_2d(F, c, s, r);
+  T c, s, r, inv_r;
+  closest_rotation_2d(F, c, s, r, inv_r);
   const Mat<T, 2> cof = cofactor_2d(F);
   Mat<T, 2> P;
   const T R[2][2] = {{c, -s}, {s, c}};
@@ -73,8 +77,8 @@ MPM_HOST_DEVICE void fixed_corotated_stress_2d_vjp(const Mat<T, 2>& F, T mu, T l
                                                    Mat<T, 2>& grad_F, T& grad_mu, T& grad_lam) {
   const T J = det_2d(F);
   const Mat<T, 2> cof = cofactor_2d(F);
-  T c, s, r;
-  closest_rotation_2d(F, c, s, r);
+  T c, s, r, inv_r;
+  closest_rotation_2d(F, c, s, r, inv_r);
   Mat<T, 2> P;
   const T R[2][2] = {{c, -s}, {s, c}};
   for (int i = 0; i < 2; ++i)
@@ -89,13 +93,13 @@ MPM_HOST_DEVICE void fixed_corotated_stress_2d_vjp(const Mat<T, 2>& F, T mu, T l
     for (int j = 0; j < 2; ++j)
       grad_F.m[i][j] += T(2) * mu * GP.m[i][j] + lam * (gP_cof * cof.m[i][j] + (J - T(1)) * cof_GP.m[i][j]);
   // Through R, where it is defined: R = R(theta), theta = atan2(b, a): dR/dtheta = [[-s, -c], [c, -s]],
-  // dtheta = (a db - b da) / r^2. (Where it is not, R = I is locally constant: the select keeps grad_F as it is.)
+  // dtheta = (a db - b da) / r^2 = (c db - s da) / r. (Where it is not, R = I is locally constant: the select keeps
+  // grad_F as it is.)
   const auto regular = r > rotation_singular_eps<T>();
   const T g_theta = T(-2) * mu * (GP.m[0][0] * (-s) + GP.m[0][1] * (-c) + GP.m[1][0] * c + GP.m[1][1] * (-s));
-  const T a = F.m[0][0] + F.m[1][1];
-  const T b = F.m[1][0] - F.m[0][1];
-  const T ga = -g_theta * b / (r * r);
-  const T gb = g_theta * a / (r * r);
+  const T g_theta_r = g_theta * inv_r;
+  const T ga = -g_theta_r * s;
+  const T gb = g_theta_r * c;
   grad_F.m[0][0] = mpm_select(regular, grad_F.m[0][0] + ga, grad_F.m[0][0]);
   grad_F.m[1][1] = mpm_select(regular, grad_F.m[1][1] + ga, grad_F.m[1][1]);
   grad_F.m[1][0] = mpm_select(regular, grad_F.m[1][0] + gb, grad_F.m[1][0]);
