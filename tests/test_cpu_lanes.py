@@ -189,3 +189,78 @@ def test_corotated_stress_op_in_lanes_gives_each_particle_its_own_values(dim, dt
     # tau is unique even where R is not (R F^T is): F = 0 and rank-deficient F included.
     err = float((together[0].double() - want[0])[finite].abs().max())
     assert err <= tol * scale["tau"], f"tau of rank-deficient F: max abs error {err:.2e}"
+
+
+# A subprocess's digests of substep (forward and gradients) and p2g_mass on scenes whose particles sit on the
+# stencils' edges, for each dim, order, dtype and thread count. MPMTORCH_SCALAR_BINS is read once per process.
+_BINS_SCRIPT = r"""
+import hashlib, json, sys
+import torch
+import mpmtorch
+from mpmtorch.ops.extension import cpu_kernel_level
+from mpmtorch.ops.stencil import margins
+
+out = {"level": cpu_kernel_level()}
+for dim in (2, 3):
+    for order in (2, 3):
+        for dtype in (torch.float32, torch.float64):
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                gen = torch.Generator().manual_seed(17)
+                lo, hi = margins(order)
+                res, dx, n = 12, 1.0 / 16.0, 203  # 203: full blocks of 8 and 4 lanes and a part-filled last one
+                xi = lo + torch.rand(n, dim, generator=gen, dtype=torch.float64) * (res - hi - lo)
+                # On the edges, exactly (dx a power of two): xi = lo, a base change (k + 1/2 quadratic, k + 1 cubic),
+                # the largest xi whose stencil fits.
+                xi[::7] = torch.floor(xi[::7] - lo) + lo
+                xi[1::11] = lo
+                xi[2::13] = res - hi - 2.0 ** -20
+                x = (0.25 + xi * dx).to(dtype)
+                f = dict(generator=gen, dtype=torch.float64)
+                leaves = [x, (torch.randn(n, dim, **f) * 3.0).to(dtype), torch.randn(n, dim, dim, **f).to(dtype),
+                          (torch.eye(dim, dtype=torch.float64) + 0.1 * torch.randn(n, dim, dim, **f)).to(dtype),
+                          (torch.randn(n, dim, dim, **f) * 10.0).to(dtype), (torch.rand(n, **f) + 0.5).to(dtype),
+                          torch.full((n,), dx ** dim / 4, dtype=dtype)]
+                leaves = [t.clone().requires_grad_(True) for t in leaves]
+                grid = dict(origin=[0.25] * dim, dx=dx, res=[res] * dim, order=order)
+                step = mpmtorch.substep(*leaves, **grid, dt=1e-3, gravity=[0.0, -9.8, 0.0][:dim], drag=0.0,
+                                        mass_threshold=1e-9, wall_kind=[2] * (2 * dim), wall_band=[2] * (2 * dim),
+                                        clamp=True)
+                loss = sum((o * torch.randn(o.shape, **f).to(dtype)).sum() for o in step)
+                grads = torch.autograd.grad(loss, leaves)
+                mass = mpmtorch.p2g_mass(leaves[0].detach(), leaves[5].detach(), **grid)
+                digest = hashlib.sha256()
+                for t in (*step, *grads, mass):
+                    digest.update(t.detach().contiguous().numpy().tobytes())
+                out[f"{dim}d-order{order}-{str(dtype)[6:]}-{threads}t"] = digest.hexdigest()
+print(json.dumps(out))
+"""
+
+
+def _binning_digests(scalar_bins: bool) -> dict:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, MPMTORCH_MIN_PARTICLES_FOR_THREADS="0",
+               PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("MPMTORCH_SCALAR_BINS", None)
+    if scalar_bins:
+        env["MPMTORCH_SCALAR_BINS"] = "1"
+    done = subprocess.run([sys.executable, "-c", _BINS_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
+                          cwd=root)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_lane_binning_gives_the_scalar_loops_schedule():
+    """stencil_bins (csrc/cpu/stencils_cpu.h) bins full blocks of particles in lanes; MPMTORCH_SCALAR_BINS=1 sends
+    every particle through its scalar loop. The bins fix the order of every node's sums and the node box which nodes
+    are zeroed and updated, so equal bits from the two say both are the same: particles on the stencils' edges, 2D
+    and 3D, both orders and dtypes, 1 and 2 threads, forward, gradients and p2g_mass."""
+    lanes, scalar = _binning_digests(False), _binning_digests(True)
+    if lanes["level"] == "baseline":
+        pytest.skip("the baseline kernel level has no lanes: both runs take the scalar loop")
+    assert lanes == scalar

@@ -216,6 +216,7 @@ struct Lanes {
   friend LaneMask<T> operator==(Lanes a, Lanes b) { return {a.v == b.v}; }
   friend LaneMask<T> operator!=(Lanes a, Lanes b) { return {a.v != b.v}; }
   friend LaneMask<T> operator<=(Lanes a, Lanes b) { return {a.v <= b.v}; }
+  friend LaneMask<T> operator>=(Lanes a, Lanes b) { return {a.v >= b.v}; }
 };
 
 // Row `particle` of an [n, D] / [n, D, D] array, per lane: loaded whole and transposed where the lanes are

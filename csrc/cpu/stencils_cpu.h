@@ -4,10 +4,12 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cstdlib>
 #include <vector>
 
 #include "../kernel_args.h"
 #include "cpu_backend.h"
+#include "lanes.h"
 #include "mpmtorch/bspline.h"
 #include "strip_schedule.h"
 
@@ -70,11 +72,80 @@ StripLayout grid_strips(const GridSpec<T, D>& g) {
   return strip_layout<D, BSpline<Order>::kWidth>(g.res);
 }
 
-// Each particle's bin in grid_strips(g) (StripSchedule's input). `box`, when given, receives the box of nodes all
-// stencils touch (a min / max reduction: the same for any thread count).
+// What stencil_bins reads of the grid, as values (its loops read only locals: their stores to the bins could alias
+// anything they reach through a reference or pointer, which the compiler would then load again for every particle).
 template <typename T, int D, int Order>
+struct BinGrid {
+  StripLayout cut;
+  T origin[D], high[D];  // xi < high[a]: the stencil ends inside the grid along axis a
+  T inv_dx, low;         // xi >= low: it starts inside
+  int64_t res[D];
+  BinGrid(const GridSpec<T, D>& g, const StripLayout& layout)
+      : cut(layout), inv_dx(g.inv_dx), low(T(BSpline<Order>::kLowMargin)) {
+    for (int a = 0; a < D; ++a) {
+      origin[a] = g.origin[a];
+      high[a] = T(g.res[a]) - T(BSpline<Order>::kHighMargin);
+      res[a] = g.res[a];
+    }
+  }
+};
+
+#if defined(MPMTORCH_CPU_LANES)
+// The bins of the N consecutive particles p0 .. p0 + N - 1 in lanes (N = Lanes<T>::N), the same values as the scalar
+// loop of stencil_bins, and each lane's base folded into lo / hi (per lane; whole numbers as T). Returns false, and
+// writes nothing, where a lane's stencil is not inside the grid: the scalar loop then redoes the block and reports
+// the particle.
+template <typename T, int D, int Order>
+inline bool stencil_bins_lanes(const T* x, int64_t p0, const BinGrid<T, D, Order>& grid, int64_t* bin,
+                               Lanes<T>* lo, Lanes<T>* hi) {
+  using L = Lanes<T>;
+  constexpr int W = BSpline<Order>::kWidth;
+  const Vec<L, D> xv = gather_vec<D>(x, LaneIndex<T>::iota(p0, p0 + L::N - 1));
+  L base[D];
+  LaneMask<T> inside;
+  for (int a = 0; a < D; ++a) {
+    const L xi = (xv[a] - grid.origin[a]) * grid.inv_dx;
+    base[a] = Order == 2 ? mpm_floor(xi - T(0.5)) : mpm_floor(xi) - T(1);  // BSpline<Order>::base
+    // As the scalar loop's tests: the float test first (false for NaN); the node test on whole numbers, exact in T.
+    const LaneMask<T> in_axis = (xi >= L(grid.low)) & (xi < L(grid.high[a])) & (base[a] >= L(T(0))) &
+                                (base[a] + T(W) <= L(T(grid.res[a])));
+    inside = a == 0 ? in_axis : inside & in_axis;
+  }
+  if (inside.bits() != (1 << L::N) - 1) return false;
+  using Index = typename LaneIndex<T>::Reg;
+  Index b = whole_to_index(base[0]).i / W;
+  for (int a = 1; a < kCutAxes<D>; ++a) b = b * int32_t(grid.cut.strips[a]) + whole_to_index(base[a]).i / W;
+  for (int l = 0; l < L::N; ++l) bin[p0 + l] = b[l];
+  for (int a = 0; a < D; ++a) {
+    lo[a] = mpm_select(base[a] < lo[a], base[a], lo[a]);
+    hi[a] = mpm_select(base[a] > hi[a], base[a], hi[a]);
+  }
+  return true;
+}
+
+// MPMTORCH_SCALAR_BINS=1 (read once per process) bins every particle with stencil_bins' scalar loop, for the test
+// that the lanes give the same schedule (tests/test_cpu_lanes.py) and for timing the two.
+inline bool scalar_bins_forced() {
+  static const bool forced = [] {
+    const char* value = std::getenv("MPMTORCH_SCALAR_BINS");
+    return value != nullptr && value[0] != '\0' && value[0] != '0';
+  }();
+  return forced;
+}
+#endif
+
+// No work of the caller's in stencil_bins' chunks.
+struct NoChunkWork {
+  void operator()(int64_t, int64_t) const {}
+};
+
+// Each particle's bin in grid_strips(g) (StripSchedule's input). `box`, when given, receives the box of nodes all
+// stencils touch (a min / max reduction: the same for any thread count). `chunk_work(begin, end)` runs after the
+// binning of each chunk [begin, end) of particles, in the same parallel region: the substep evaluates its stress
+// there instead of in a region of its own.
+template <typename T, int D, int Order, typename ChunkWork = NoChunkWork>
 Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>& g, Status& status,
-                                    NodeBox<D>* box = nullptr) {
+                                    NodeBox<D>* box = nullptr, const ChunkWork& chunk_work = ChunkWork{}) {
   using Spline = BSpline<Order>;
   constexpr int kWidth = Spline::kWidth;
   const StripLayout layout = grid_strips<T, D, Order>(g);
@@ -85,49 +156,70 @@ Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>&
     base_min[a] = g.res[a];
     base_max[a] = -1;
   }
+  const BinGrid<T, D, Order> bin_grid(g, layout);
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
-    // The loop reads only locals: its stores to bin[] could alias the captured references, which the compiler would
-    // then load again for every particle. With strip_bin's constant axes: 7.0M -> 5.5M instructions for 30 steps of
-    // the peer 128² disk (callgrind).
+    // Locals only (BinGrid). Full blocks of particles in lanes (stencil_bins_lanes): 15.5M -> 3.6M instructions for
+    // two 30-step forwards of the peer 128² disk (callgrind; the scalar loop alone, MPMTORCH_SCALAR_BINS=1, 15.4M).
     const T* const xs = x;
     int64_t* const out = bin.data();
-    const StripLayout cut = layout;
-    const T inv_dx = g.inv_dx, low = T(Spline::kLowMargin);
-    T origin[D], high[D];
-    int64_t res[D];
-    for (int a = 0; a < D; ++a) {
-      origin[a] = g.origin[a];
-      high[a] = T(g.res[a]) - T(Spline::kHighMargin);
-      res[a] = g.res[a];
-    }
+    const BinGrid<T, D, Order> grid = bin_grid;
     int64_t lo[D], hi[D], bad = n;
     for (int a = 0; a < D; ++a) {
-      lo[a] = res[a];
+      lo[a] = grid.res[a];
       hi[a] = -1;
     }
-    for (int64_t p = begin; p < end; ++p) {
-      // Only the bounds and the first stencil node: the weights are computed where they are used.
-      int64_t base[D];
-      bool inside = true;
-      for (int a = 0; a < D; ++a) {
-        const T xi = (xs[p * D + a] - origin[a]) * inv_dx;
-        const bool in_axis = xi >= low && xi < high[a];  // false for NaN
-        // The integer test keeps the no-out-of-bounds guarantee independent of rounding; the float test keeps the
-        // conversion defined (a NaN or huge xi is converted as `low`).
-        const int64_t b = Spline::base(in_axis ? xi : low);
-        inside = inside && in_axis && b >= 0 && b + kWidth <= res[a];
-        base[a] = b;
+    int64_t p = begin;
+#if defined(MPMTORCH_CPU_LANES)
+    using L = Lanes<T>;
+    const bool lanes = n * D < INT32_MAX && !scalar_bins_forced();  // the lanes' int32 gather indices
+    L lane_lo[D], lane_hi[D];
+    for (int a = 0; a < D; ++a) {
+      lane_lo[a] = L(T(grid.res[a]));
+      lane_hi[a] = L(T(-1));
+    }
+#endif
+    while (p < end) {
+      int64_t stop = end;
+#if defined(MPMTORCH_CPU_LANES)
+      // Full blocks in lanes; a block with a particle outside the grid (its lanes wrote nothing) and the part-filled
+      // tail go through the scalar loop below.
+      if (lanes) {
+        while (p + L::N <= end && stencil_bins_lanes<T, D, Order>(xs, p, grid, out, lane_lo, lane_hi)) p += L::N;
+        stop = std::min(end, p + L::N);
       }
-      if (!inside) {
-        bad = p < bad ? p : bad;
-        for (int a = 0; a < D; ++a) base[a] = 0;
-      }
-      out[p] = strip_bin<D, kWidth>(cut, base);
-      for (int a = 0; a < D; ++a) {
-        lo[a] = base[a] < lo[a] ? base[a] : lo[a];
-        hi[a] = base[a] > hi[a] ? base[a] : hi[a];
+#endif
+      for (; p < stop; ++p) {
+        // Only the bounds and the first stencil node: the weights are computed where they are used.
+        int64_t base[D];
+        bool inside = true;
+        for (int a = 0; a < D; ++a) {
+          const T xi = (xs[p * D + a] - grid.origin[a]) * grid.inv_dx;
+          const bool in_axis = xi >= grid.low && xi < grid.high[a];  // false for NaN
+          // The integer test keeps the no-out-of-bounds guarantee independent of rounding; the float test keeps
+          // the conversion defined (a NaN or huge xi is converted as `low`).
+          const int64_t b = Spline::base(in_axis ? xi : grid.low);
+          inside = inside && in_axis && b >= 0 && b + kWidth <= grid.res[a];
+          base[a] = b;
+        }
+        if (!inside) {
+          bad = p < bad ? p : bad;
+          for (int a = 0; a < D; ++a) base[a] = 0;
+        }
+        out[p] = strip_bin<D, kWidth>(grid.cut, base);
+        for (int a = 0; a < D; ++a) {
+          lo[a] = base[a] < lo[a] ? base[a] : lo[a];
+          hi[a] = base[a] > hi[a] ? base[a] : hi[a];
+        }
       }
     }
+#if defined(MPMTORCH_CPU_LANES)
+    for (int a = 0; a < D; ++a)
+      for (int l = 0; l < L::N; ++l) {
+        lo[a] = std::min(lo[a], int64_t(lane_lo[a].v[l]));
+        hi[a] = std::max(hi[a], int64_t(lane_hi[a].v[l]));
+      }
+#endif
+    chunk_work(begin, end);
     if (bad < n) record_first(first_bad, bad);
     if (box != nullptr) {
       for (int a = 0; a < D; ++a) {

@@ -27,7 +27,6 @@ namespace {
 
 constexpr int64_t kParticleGrain = 256;
 constexpr int64_t kNodeGrain = 1024;
-constexpr int64_t kStressGrain = 1024;  // particles, for the built-in stress evaluated before the lane passes' P2G
 // Zeroing is split between threads in chunks of at least this many values. Each thread zeroes about the nodes it
 // then scatters to (the box's lines and the scatter's runs of bins both go in grid order), and the other core, which
 // wrote half of those lines in the last step, does not have to give them up to one thread zeroing them all.
@@ -99,28 +98,29 @@ struct StressSource {
     return t;
   }
 #if defined(MPMTORCH_CPU_LANES)
-  // The stress for the lane passes' P2G, which gathers it as it gathers a stress tensor: tau itself, or every
-  // particle's built-in stress evaluated into `keep` first, in blocks of consecutive particles (fixed by the index, so
-  // the bits do not depend on the thread count): a block all of fixed-corotated material in lanes, any other block
-  // per particle. Evaluated inside P2G's blocks instead (through session 11), the stress ran on the schedule's blocks,
-  // stored `keep` one value at a time and lengthened the P2G loop; this pass measured 2-9% faster float64 steps
-  // (scripts/dtype_ab.py's peer disk, the two alternated in one process), float32 0-3%.
-  const T* evaluate_for_lanes(int64_t n) const {
-    if (elastic == nullptr) return tau;
+  // The lane passes' P2G gathers the stress as it gathers a stress tensor: tau itself, or every particle's built-in
+  // stress evaluated into `keep` first, in blocks of N consecutive particles (fixed by the index, so the bits do not
+  // depend on the thread count): a block all of fixed-corotated material in lanes, any other block per particle.
+  // evaluate_blocks(begin, end) evaluates the blocks whose first particle lies in [begin, end): called for the
+  // chunks of stencil_bins' region, which covers [0, n), it evaluates every block once without a region of its own
+  // (one more region measured slower two-thread 64² forwards). Evaluated inside P2G's blocks instead (through
+  // session 11), the stress ran on the schedule's blocks, stored `keep` one value at a time and lengthened the P2G
+  // loop; evaluating it first measured 2-11% faster float64 steps at 128² (the two alternated in one process),
+  // float32 0-3%.
+  bool evaluates() const { return elastic != nullptr; }
+  void evaluate_blocks(int64_t begin, int64_t end, int64_t n) const {
     constexpr int64_t N = Lanes<T>::N;
-    cpu_parallel_for(0, (n + N - 1) / N, kStressGrain / N, [&](int64_t begin, int64_t end) {
-      for (int64_t b = begin; b < end; ++b) {
-        const int64_t p0 = b * N;
-        const int count = int(std::min<int64_t>(N, n - p0));
-        if (all_fixed_corotated(elastic->material, p0, count)) {
-          fixed_corotated_stress_block<T, D>(F, elastic->mu, elastic->lam, p0, count, keep);
-          continue;
-        }
-        for (int64_t p = p0; p < p0 + count; ++p) at(p);  // at() stores to keep
+    for (int64_t p0 = (begin + N - 1) / N * N; p0 < end; p0 += N) {
+      const int count = int(std::min<int64_t>(N, n - p0));
+      if (all_fixed_corotated(elastic->material, p0, count)) {
+        fixed_corotated_stress_block<T, D>(F, elastic->mu, elastic->lam, p0, count, keep);
+        continue;
       }
-    });
-    return keep;
+      for (int64_t p = p0; p < p0 + count; ++p) at(p);  // at() stores to keep
+    }
   }
+  // What the lane passes' P2G gathers: tau, or `keep` once evaluate_blocks has covered [0, n).
+  const T* lanes_tau() const { return elastic != nullptr ? keep : tau; }
 #endif
   // The status of an undefined built-in stress, as the stress op reports it (csrc/cpu/material_cpu.cpp).
   Status status(int64_t n) const {
@@ -132,6 +132,19 @@ struct StressSource {
                     : Status::at(StatusKind::kInvalidMaterial, StatusArg::kMaterial, p);
   }
 };
+
+// stencil_bins' per-chunk work for a substep: the built-in stress of the chunk's blocks where `evaluate` (the lane
+// passes with a built-in material), nothing otherwise.
+template <typename T, int D>
+auto stress_chunks(const StressSource<T, D>& stress, int64_t n, bool evaluate) {
+  return [&stress, n, evaluate](int64_t begin, int64_t end) {
+#if defined(MPMTORCH_CPU_LANES)
+    if (evaluate) stress.evaluate_blocks(begin, end, n);
+#else
+    (void)stress, (void)n, (void)evaluate, (void)begin, (void)end;
+#endif
+  };
+}
 
 // P2G and grid update into scratch grids; shared by the forward and the backward (which recomputes them). Only the
 // nodes in `nodes` (the box the stencils touch) are zeroed and updated. `keep_stencils`, where given, receives each
@@ -147,7 +160,7 @@ void build_grid(const ParticleInputs<T, D>& s, const StressSource<T, D>& stress,
   // scalar loop.
   if (lanes_fit<T, D>(s.n, g.num_nodes()) && keep_stencils == nullptr) {
     const P2GLaneArgs<T, D> lanes{s.x, s.v, s.C, s.m, s.vol};
-    const T* const tau = stress.evaluate_for_lanes(s.n);
+    const T* const tau = stress.lanes_tau();  // the caller evaluated a built-in stress (StressSource)
     const auto stress_of = [tau](const LaneIndex<T>& particle, const int64_t*, int) {
       return gather_mat<D>(tau, particle);
     };
@@ -180,17 +193,13 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   T *x_new = out.x, *v_new = out.v, *C_new = out.C, *F_new = out.F;
   const trace::Span span(trace::kForward, "substep_forward");
   Status st;
-  NodeBox<D> active;
-  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
-  if (!st.ok()) return st;
-  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
 #if defined(MPMTORCH_CPU_LANES)
   const bool lanes = lanes_fit<T, D>(s.n, nodes);
 #else
   const bool lanes = false;
 #endif
-  // The lane passes evaluate the built-in stress into a buffer before P2G (StressSource::evaluate_for_lanes).
+  // The lane passes evaluate the built-in stress into a buffer before P2G (StressSource::evaluate_blocks).
   const bool stress_buffer = elastic != nullptr && lanes;
   const Scratch<T> scratch(size_t(nodes) * (1 + 2 * D) + (stress_buffer ? size_t(s.n) * D * D : 0));
   T* const grid_mass = scratch.data();
@@ -198,6 +207,10 @@ Status substep_forward(const ParticleInputs<T, D>& s, const T* F, const ElasticI
   T* const grid_v = grid_mom + nodes * D;
   std::atomic<int64_t> first_undefined{s.n};
   const StressSource<T, D> stress{s.tau, elastic, F, stress_buffer ? grid_v + nodes * D : nullptr, &first_undefined};
+  NodeBox<D> active;
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active, stress_chunks(stress, s.n, stress_buffer));
+  if (!st.ok()) return st;
+  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   // The G2P pass below builds each stencil again: keeping them from P2G measured more instructions in the forward
   // (storing and reloading a stencil costs more than building it once more); the backward's two later passes gain.
   build_grid<T, D, Order>(s, stress, g, gp, schedule, active, dt, grid_mass, grid_mom, grid_v, nullptr);
@@ -250,10 +263,6 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   T *gx = out.x, *gv = out.v, *gC = out.C, *gtau = out.tau, *gm = out.m, *gvol = out.vol;
   const trace::Span span(trace::kBackward, "substep_backward");
   Status st;
-  NodeBox<D> active;
-  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active);
-  if (!st.ok()) return st;
-  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   const int64_t nodes = g.num_nodes();
   const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;
   const Scratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
@@ -268,6 +277,11 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
 #else
   const bool lanes = false;
 #endif
+  NodeBox<D> active;
+  const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active,
+                                              stress_chunks(stress, s.n, elastic != nullptr && lanes));
+  if (!st.ok()) return st;
+  const StripSchedule schedule(bins.data(), s.n, grid_strips<T, D, Order>(g));
   // The scalar passes read the stencils the recomputed P2G keeps (6-8% fewer instructions in a 2D backward); the
   // lane passes build theirs again, which costs less than loading kept ones into lanes.
   const Scratch<Stencil<T, D, Order>> stencils(lanes ? 0 : size_t(s.n));
