@@ -2,8 +2,8 @@
 blocks of 8 float32 or 4 float64 particles in AVX2 lanes; the scalar loops at the baseline level). Particle counts that
 leave the last block part-filled, 2D and 3D, both spline orders, clamped moves and tiled grids, stress tensors and the
 built-in materials, against the pure-torch twin; the non-finite report names the particle, whichever lane it
-sits in; and the fixed-corotated stress op in lanes (csrc/cpu/stress_lanes.h, 2D and 3D) gives each particle the bits
-it gets alone."""
+sits in; the fixed-corotated stress op in lanes (csrc/cpu/stress_lanes.h, 2D and 3D) gives each particle the bits
+it gets alone; and the binning in lanes (csrc/cpu/stencils_cpu.h) gives the scalar loop's schedule."""
 import math
 
 import pytest

@@ -158,8 +158,9 @@ Uninitialized<int64_t> stencil_bins(const T* x, int64_t n, const GridSpec<T, D>&
   }
   const BinGrid<T, D, Order> bin_grid(g, layout);
   cpu_parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
-    // Locals only (BinGrid). Full blocks of particles in lanes (stencil_bins_lanes): 15.5M -> 3.6M instructions for
-    // two 30-step forwards of the peer 128² disk (callgrind; the scalar loop alone, MPMTORCH_SCALAR_BINS=1, 15.4M).
+    // Locals only (BinGrid). Full blocks of particles in lanes (stencil_bins_lanes): the binning loop 15.2M -> 3.5M
+    // instructions for two 30-step forwards of the peer 128² disk (callgrind; the scalar loop of the same build,
+    // MPMTORCH_SCALAR_BINS=1, 15.2M).
     const T* const xs = x;
     int64_t* const out = bin.data();
     const BinGrid<T, D, Order> grid = bin_grid;

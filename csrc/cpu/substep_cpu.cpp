@@ -107,7 +107,6 @@ struct StressSource {
   // session 11), the stress ran on the schedule's blocks, stored `keep` one value at a time and lengthened the P2G
   // loop; evaluating it first measured 2-11% faster float64 steps at 128² (the two alternated in one process),
   // float32 0-3%.
-  bool evaluates() const { return elastic != nullptr; }
   void evaluate_blocks(int64_t begin, int64_t end, int64_t n) const {
     constexpr int64_t N = Lanes<T>::N;
     for (int64_t p0 = (begin + N - 1) / N * N; p0 < end; p0 += N) {
