@@ -1,9 +1,9 @@
 """The stress fused into the substep (the substep_elastic op, issue #12): a rollout with the built-in materials runs
 one op per step whose kernel evaluates the stress of F itself (before P2G, into scratch) and pulls dL/dtau back
-through it inside the P2G VJP. It must give what the stress op followed by the substep op gives (Simulator.fuse_stress = False), forward and
-gradients (the simulator fuses in 2D, and in 3D without gradients: Simulator.fuses_stress), report an undefined
-stress as the stress op does, and gradcheck in float64 in 3D (the 2D op is in the generic op tests of
-test_ops.py).
+through it inside the P2G VJP. It must give what the stress op followed by the substep op gives
+(Simulator.fuse_stress = False), forward and gradients (the simulator fuses in 2D, and in 3D without gradients:
+Simulator.fuses_stress), report an undefined stress as the stress op does, and gradcheck in float64 in 3D (the 2D
+op is in the generic op tests of test_ops.py).
 """
 
 from __future__ import annotations

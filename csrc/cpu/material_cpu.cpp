@@ -52,12 +52,10 @@ struct CpuMaterial : CpuBackend {
     const int lanes = lane_count<T, D>(n);
     const auto block = [&](int64_t p0, int count) {
 #if defined(MPMTORCH_CPU_LANES)
-      if (lanes > 1 && all_fixed_corotated(material, p0, count)) {
-        fixed_corotated_stress_block<T, D>(F, mu, lam, p0, count, tau);
-        return true;
-      }
-#endif
+      return lanes > 1 && fixed_corotated_stress_if_uniform<T, D>(material, F, mu, lam, p0, count, tau);
+#else
       return false;
+#endif
     };
     for_each_particle(n, lanes, block, one);
     const int64_t p = first_bad.load();

@@ -44,6 +44,17 @@ void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t
     for (int e = 0; e < D * D; ++e) tau[(p0 + l) * D * D + e] = t.m[e / D][e % D].v[l];
 }
 
+// The stress of the block p0 .. p0 + count - 1 in lanes where its particles are all fixed-corotated (returns true);
+// false, writing nothing, otherwise (the caller then evaluates them one at a time). The stress op and the fused
+// substep's stress pass both take their blocks through it.
+template <typename T, int D>
+bool fixed_corotated_stress_if_uniform(const int32_t* material, const T* F, const T* mu, const T* lam, int64_t p0,
+                                       int count, T* tau) {
+  if (!all_fixed_corotated(material, p0, count)) return false;
+  fixed_corotated_stress_block<T, D>(F, mu, lam, p0, count, tau);
+  return true;
+}
+
 // dL/dF, dL/dmu, dL/dlam of the same block given G = dL/dtau.
 template <typename T, int D>
 void fixed_corotated_stress_vjp_block(const T* G, const T* F, const T* mu, const T* lam, int64_t p0, int count, T* gF,

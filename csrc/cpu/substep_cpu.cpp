@@ -111,10 +111,8 @@ struct StressSource {
     constexpr int64_t N = Lanes<T>::N;
     for (int64_t p0 = (begin + N - 1) / N * N; p0 < end; p0 += N) {
       const int count = int(std::min<int64_t>(N, n - p0));
-      if (all_fixed_corotated(elastic->material, p0, count)) {
-        fixed_corotated_stress_block<T, D>(F, elastic->mu, elastic->lam, p0, count, keep);
+      if (fixed_corotated_stress_if_uniform<T, D>(elastic->material, F, elastic->mu, elastic->lam, p0, count, keep))
         continue;
-      }
       for (int64_t p = p0; p < p0 + count; ++p) at(p);  // at() stores to keep
     }
   }
