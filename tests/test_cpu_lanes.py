@@ -4,6 +4,7 @@ leave the last block part-filled, 2D and 3D, both spline orders, clamped moves a
 built-in materials, against the pure-torch twin; the non-finite report names the particle, whichever lane it
 sits in; the fixed-corotated stress op in lanes (csrc/cpu/stress_lanes.h, 2D and 3D) gives each particle the bits
 it gets alone; and the binning in lanes (csrc/cpu/stencils_cpu.h) gives the scalar loop's schedule."""
+import functools
 import math
 
 import pytest
@@ -191,8 +192,9 @@ def test_corotated_stress_op_in_lanes_gives_each_particle_its_own_values(dim, dt
     assert err <= tol * scale["tau"], f"tau of rank-deficient F: max abs error {err:.2e}"
 
 
-# A subprocess's digests of substep (forward and gradients) and p2g_mass on scenes whose particles sit on the
-# stencils' edges, for each dim, order, dtype and thread count. MPMTORCH_SCALAR_BINS is read once per process.
+# A subprocess's digests of substep and substep_elastic (forward and gradients), kirchhoff_stress (and its gradients)
+# and p2g_mass on scenes whose particles sit on the stencils' edges, for each dim, order, dtype and thread count.
+# MPMTORCH_SCALAR_BINS and MPMTORCH_LANE_GATHERS are read once per process.
 _BINS_SCRIPT = r"""
 import hashlib, json, sys
 import torch
@@ -229,15 +231,32 @@ for dim in (2, 3):
                 loss = sum((o * torch.randn(o.shape, **f).to(dtype)).sum() for o in step)
                 grads = torch.autograd.grad(loss, leaves)
                 mass = mpmtorch.p2g_mass(leaves[0].detach(), leaves[5].detach(), **grid)
+                # The built-in stress in the fused step and in its own op: all fixed-corotated blocks in lanes, blocks
+                # with a neo-Hookean particle per particle.
+                material = torch.zeros(n, dtype=torch.int32)
+                material[100::9] = 1
+                mu, lam = [(torch.rand(n, **f) * 20 + 5).to(dtype).requires_grad_(True) for _ in range(2)]
+                elastic = [leaves[0], leaves[1], leaves[2], leaves[3], mu, lam, material, leaves[5], leaves[6]]
+                step_e = mpmtorch.substep_elastic(*elastic, **grid, dt=1e-3, gravity=[0.0, -9.8, 0.0][:dim],
+                                                  drag=0.0, mass_threshold=1e-9, wall_kind=[2] * (2 * dim),
+                                                  wall_band=[2] * (2 * dim), clamp=True)
+                loss_e = sum((o * torch.randn(o.shape, **f).to(dtype)).sum() for o in step_e)
+                differentiable = [t for t in elastic if t.requires_grad]
+                grads_e = torch.autograd.grad(loss_e, differentiable)
+                tau = mpmtorch.kirchhoff_stress(leaves[3], mu, lam, material)
+                grads_tau = torch.autograd.grad((tau * torch.randn(tau.shape, **f).to(dtype)).sum(),
+                                                [leaves[3], mu, lam])
                 digest = hashlib.sha256()
-                for t in (*step, *grads, mass):
+                for t in (*step, *grads, mass, *step_e, *grads_e, tau, *grads_tau):
                     digest.update(t.detach().contiguous().numpy().tobytes())
                 out[f"{dim}d-order{order}-{str(dtype)[6:]}-{threads}t"] = digest.hexdigest()
 print(json.dumps(out))
 """
 
 
-def _binning_digests(scalar_bins: bool) -> dict:
+@functools.lru_cache(maxsize=None)
+def _lane_digests(switch: str | None) -> dict:
+    """_BINS_SCRIPT's digests with the environment variable `switch` set to 1 (None: neither switch set)."""
     import json
     import os
     import subprocess
@@ -246,9 +265,10 @@ def _binning_digests(scalar_bins: bool) -> dict:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, MPMTORCH_MIN_PARTICLES_FOR_THREADS="0",
                PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("MPMTORCH_SCALAR_BINS", None)
-    if scalar_bins:
-        env["MPMTORCH_SCALAR_BINS"] = "1"
+    for name in ("MPMTORCH_SCALAR_BINS", "MPMTORCH_LANE_GATHERS"):
+        env.pop(name, None)
+    if switch is not None:
+        env[switch] = "1"
     done = subprocess.run([sys.executable, "-c", _BINS_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
                           cwd=root)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -260,7 +280,20 @@ def test_lane_binning_gives_the_scalar_loops_schedule():
     every particle through its scalar loop. The bins fix the order of every node's sums and the node box which nodes
     are zeroed and updated, so equal bits from the two say both are the same: particles on the stencils' edges, 2D
     and 3D, both orders and dtypes, 1 and 2 threads, forward, gradients and p2g_mass."""
-    lanes, scalar = _binning_digests(False), _binning_digests(True)
+    lanes, scalar = _lane_digests(None), _lane_digests("MPMTORCH_SCALAR_BINS")
     if lanes["level"] == "baseline":
         pytest.skip("the baseline kernel level has no lanes: both runs take the scalar loop")
     assert lanes == scalar
+
+
+def test_row_loads_give_the_gathers_bits():
+    """The lane passes read a stencil row's grid values and a particle's row (x, v, C, F, tau) whole per lane and
+    transpose them (load_lane_rows, csrc/cpu/lanes.h); MPMTORCH_LANE_GATHERS=1 sends those reads back to AVX2
+    gathers. Both must read the same values into the same lanes, so every output and gradient has the same bits:
+    the scenes of the binning test (particles on the stencils' edges, part-filled last blocks, 2D and 3D, both
+    orders and dtypes, 1 and 2 threads), with a stress tensor and with the built-in stress in lanes and per
+    particle."""
+    loads, gathers = _lane_digests(None), _lane_digests("MPMTORCH_LANE_GATHERS")
+    if loads["level"] != "avx2":
+        pytest.skip(f"the row loads are the avx2 level's; this process runs the {loads['level']} kernels")
+    assert loads == gathers

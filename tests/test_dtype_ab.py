@@ -19,10 +19,19 @@ def load_script():
 
 def test_it_times_both_dtypes_in_alternated_rounds():
     ab = load_script()
-    times = ab.measure(grid=16, rounds=2, threads=1, steps=5)
-    assert set(times) == {(d, m) for d in ("float32", "float64") for m in ("fwd", "fb")}
+    times, faults = ab.measure(grid=16, rounds=2, threads=1, steps=5)
+    assert set(times) == set(faults) == {(d, m) for d in ("float32", "float64") for m in ("fwd", "fb")}
     for values in times.values():
         assert len(values) == 2 and all(v > 0 for v in values)
+    for counts in faults.values():
+        assert len(counts) == 2 and all(isinstance(c, int) and c >= 0 for c in counts)
+
+
+def test_it_prints_the_ratio_over_all_rounds_and_over_the_fault_free_ones(capsys):
+    ab = load_script()
+    assert ab.main(["--grid", "16", "--rounds", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("float64 / float32") == 2 and out.count("page faults: float32") == 2, out
 
 
 def test_bad_arguments_are_refused_with_a_sentence(capsys):

@@ -16,6 +16,7 @@
 #include <immintrin.h>
 
 #include <cstdint>
+#include <cstdlib>
 
 #include "mpmtorch/common.h"
 
@@ -219,8 +220,111 @@ struct Lanes {
   friend LaneMask<T> operator>=(Lanes a, Lanes b) { return {a.v >= b.v}; }
 };
 
-// Row `particle` of an [n, D] / [n, D, D] array, per lane: loaded whole and transposed where the lanes are
-// consecutive rows and RowShuffle has the row length, else gathered.
+// V consecutive values per lane, each lane from its own address, transposed: out[k] lane l = rows[l][k]. The
+// passes' grid reads (a stencil row's W nodes of C values are W * C consecutive values) and their reads of particle
+// rows in the strip schedule's order (x, v, C, F: D or D * D consecutive values) take them instead of V gathers. On
+// the Zen 4 this was measured on, a gather cost several times the loads and shuffles that replace it: a standalone
+// loop over the peer 128² disk's stencil rows (18 float64 values a particle) took 10.0-10.7 ns a particle with
+// gathers, 3.0-3.1 with these loads; the peer step's A/B is in the README (Speed). Chunks of 4, then 2, then 1
+// value; every load stays inside the lane's V values. AVX2 registers only: where kLaneRows is false the callers
+// gather (the AVX-512 levels, whose gathers were not measured against loads).
+//
+// MPMTORCH_LANE_GATHERS=1 (read once per process) sends those reads back to the gathers, for the test that both give
+// the same bits (tests/test_cpu_lanes.py) and for timing the two.
+inline bool lane_gathers_forced() {
+  static const bool forced = [] {
+    const char* value = std::getenv("MPMTORCH_LANE_GATHERS");
+    return value != nullptr && value[0] != '\0' && value[0] != '0';
+  }();
+  return forced;
+}
+
+#if !(defined(__AVX512F__) && defined(__AVX512DQ__))
+template <typename T>
+constexpr bool kLaneRows = true;
+
+template <int V>
+inline void load_lane_rows(const double* const (&rows)[4], __m256d (&out)[V]) {
+  int k = 0;
+  for (; k + 4 <= V; k += 4) {  // a 4 x 4 transpose
+    const __m256d r0 = _mm256_loadu_pd(rows[0] + k), r1 = _mm256_loadu_pd(rows[1] + k),
+                  r2 = _mm256_loadu_pd(rows[2] + k), r3 = _mm256_loadu_pd(rows[3] + k);
+    const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);
+    const __m256d t2 = _mm256_unpacklo_pd(r2, r3), t3 = _mm256_unpackhi_pd(r2, r3);
+    out[k] = _mm256_permute2f128_pd(t0, t2, 0x20);
+    out[k + 1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+    out[k + 2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+    out[k + 3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+  }
+  if (V - k >= 2) {  // (a0 a1 | c0 c1), (b0 b1 | d0 d1) -> (a0 b0 c0 d0), (a1 b1 c1 d1)
+    const __m256d u0 =
+        _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(rows[0] + k)), _mm_loadu_pd(rows[2] + k), 1);
+    const __m256d u1 =
+        _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(rows[1] + k)), _mm_loadu_pd(rows[3] + k), 1);
+    out[k] = _mm256_unpacklo_pd(u0, u1);
+    out[k + 1] = _mm256_unpackhi_pd(u0, u1);
+    k += 2;
+  }
+  if (V - k == 1) out[k] = _mm256_set_pd(rows[3][k], rows[2][k], rows[1][k], rows[0][k]);
+}
+
+template <int V>
+inline void load_lane_rows(const float* const (&rows)[8], __m256 (&out)[V]) {
+  int k = 0;
+  for (; k + 4 <= V; k += 4) {  // lanes l and l + 4 share a register, then a 4 x 4 transpose within each half
+    __m256 q[4];
+    for (int l = 0; l < 4; ++l)
+      q[l] = _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_loadu_ps(rows[l] + k)), _mm_loadu_ps(rows[l + 4] + k),
+                                  1);
+    const __m256 t0 = _mm256_unpacklo_ps(q[0], q[1]), t1 = _mm256_unpackhi_ps(q[0], q[1]);
+    const __m256 t2 = _mm256_unpacklo_ps(q[2], q[3]), t3 = _mm256_unpackhi_ps(q[2], q[3]);
+    out[k] = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
+    out[k + 1] = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
+    out[k + 2] = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
+    out[k + 3] = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  if (V - k >= 2) {  // 64-bit pairs: (0 1 | 4 5) and (2 3 | 6 7) lanes, then the even / odd values
+    __m128 x[4];
+    for (int h = 0; h < 4; ++h) {  // lanes (0 1), (2 3), (4 5), (6 7)
+      // __m64 may alias the floats
+      const __m128 lo = _mm_loadl_pi(_mm_setzero_ps(), reinterpret_cast<const __m64*>(rows[2 * h] + k));
+      x[h] = _mm_loadh_pi(lo, reinterpret_cast<const __m64*>(rows[2 * h + 1] + k));
+    }
+    const __m256 y0 = _mm256_insertf128_ps(_mm256_castps128_ps256(x[0]), x[2], 1);
+    const __m256 y1 = _mm256_insertf128_ps(_mm256_castps128_ps256(x[1]), x[3], 1);
+    out[k] = _mm256_shuffle_ps(y0, y1, _MM_SHUFFLE(2, 0, 2, 0));
+    out[k + 1] = _mm256_shuffle_ps(y0, y1, _MM_SHUFFLE(3, 1, 3, 1));
+    k += 2;
+  }
+  if (V - k == 1)
+    out[k] = _mm256_set_ps(rows[7][k], rows[6][k], rows[5][k], rows[4][k], rows[3][k], rows[2][k], rows[1][k],
+                           rows[0][k]);
+}
+#else
+template <typename T>
+constexpr bool kLaneRows = false;
+template <int V, typename Rows, typename Out>
+void load_lane_rows(const Rows& rows, Out& out);  // not defined: the callers' `if constexpr (kLaneRows<T>)` drops it
+#endif
+
+// Where each lane's row of K values starts in an [n, K] array (lane l: row particle.i[l]).
+template <int K, typename T>
+struct LaneRowStarts {
+  const T* at[LaneRegs<T>::kWidth];
+};
+template <int K, typename T>
+auto particle_rows(const T* a, LaneIndex<T> particle) {
+  constexpr int N = LaneRegs<T>::kWidth;
+  alignas(64) int32_t row[N];
+  for (int l = 0; l < N; ++l) row[l] = particle.i[l];
+  LaneRowStarts<K, T> r;
+  for (int l = 0; l < N; ++l) r.at[l] = a + int64_t(row[l]) * K;
+  return r;
+}
+
+// Row `particle` of an [n, D] / [n, D, D] array, per lane: loaded whole and transposed, in one piece where the lanes
+// are consecutive rows and RowShuffle has the row length, else row by row (load_lane_rows); gathered at the AVX-512
+// levels.
 template <int D, typename T>
 MPM_HOST_DEVICE Vec<Lanes<T>, D> gather_vec(const T* a, LaneIndex<T> particle) {
   Vec<Lanes<T>, D> r;
@@ -228,6 +332,14 @@ MPM_HOST_DEVICE Vec<Lanes<T>, D> gather_vec(const T* a, LaneIndex<T> particle) {
     if (particle.first_row >= 0) {
       typename LaneRegs<T>::Value v[D];
       RowShuffle<T, D>::load(a + particle.first_row * D, v);
+      for (int c = 0; c < D; ++c) r[c] = Lanes<T>(v[c]);
+      return r;
+    }
+  }
+  if constexpr (kLaneRows<T>) {
+    if (!lane_gathers_forced()) {
+      typename LaneRegs<T>::Value v[D];
+      load_lane_rows<D>(particle_rows<D>(a, particle).at, v);
       for (int c = 0; c < D; ++c) r[c] = Lanes<T>(v[c]);
       return r;
     }
@@ -242,6 +354,14 @@ MPM_HOST_DEVICE Mat<Lanes<T>, D> gather_mat(const T* a, LaneIndex<T> particle) {
     if (particle.first_row >= 0) {
       typename LaneRegs<T>::Value v[D * D];
       RowShuffle<T, D * D>::load(a + particle.first_row * (D * D), v);
+      for (int e = 0; e < D * D; ++e) r.m[e / D][e % D] = Lanes<T>(v[e]);
+      return r;
+    }
+  }
+  if constexpr (kLaneRows<T>) {
+    if (!lane_gathers_forced()) {
+      typename LaneRegs<T>::Value v[D * D];
+      load_lane_rows<D * D>(particle_rows<D * D>(a, particle).at, v);
       for (int e = 0; e < D * D; ++e) r.m[e / D][e % D] = Lanes<T>(v[e]);
       return r;
     }

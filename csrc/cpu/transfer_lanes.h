@@ -2,8 +2,9 @@
 // the forward's last pass (G2P, advection, F update), and the backward's G2P VJP and P2G VJP. Per lane, the arithmetic
 // of Stencil::build, p2g_particle, g2p_particle, advect_position, update_deformation and their VJPs
 // (mpmtorch/bspline.h, transfer.h, advect.h), much of it by instantiating those templates for Lanes<T>. The grid reads
-// are real AVX2 / AVX-512 gathers (vgatherdps), which GCC does not emit for the scalar loop vectorized by `omp simd`
-// (README, Speed). The scatters (P2G, G2P VJP) compute a block's node contributions in lanes and add them to the grid
+// take a stencil row's consecutive values whole per lane and transpose them (LaneStencil::load_nodes; AVX2), or are
+// real AVX-512 gathers (vgatherdps), which GCC does not emit for the scalar loop vectorized by `omp simd` (README,
+// Speed). The scatters (P2G, G2P VJP) compute a block's node contributions in lanes and add them to the grid
 // one particle at a time, in the block's order, so each node receives its sums in the strip schedule's order as in
 // the scalar loop. The scalar loops stay the path of the baseline level.
 #pragma once
@@ -67,6 +68,37 @@ struct LaneStencil {
       for (int i = 0; i < W; ++i) dpos_axis[a][i] = (T(i) - f[a]) * g.dx;
       first = first * int32_t(g.res[a]) + whole_to_index(b);
     }
+  }
+
+  // The grid's C values at every stencil node, per lane: out[k][c] for the node k of for_each_node. A stencil row's
+  // W nodes are W * C consecutive values, loaded whole per lane and transposed (load_lane_rows) where kLaneRows;
+  // gathered otherwise. Either way the same values.
+  template <int C, int K = IntPow<W, D>::value>
+  void load_nodes(const GridSpec<T, D>& g, const T* grid, L (&out)[K][C]) const {
+    if constexpr (kLaneRows<T>) {
+      if (lane_gathers_forced()) return gather_nodes<C>(g, grid, out);
+      constexpr int N = L::N;
+      alignas(64) int32_t node0[N];
+      for (int l = 0; l < N; ++l) node0[l] = first.i[l];
+      MPM_UNROLL
+      for (int r = 0; r < K / W; ++r) {
+        const int64_t row = D == 2 ? int64_t(r) * g.res[1] : (int64_t(r / W) * g.res[1] + r % W) * g.res[2];
+        const T* rows[N];
+        for (int l = 0; l < N; ++l) rows[l] = grid + (node0[l] + row) * C;
+        typename LaneRegs<T>::Value v[W * C];
+        load_lane_rows<W * C>(rows, v);
+        for (int j = 0; j < W; ++j)
+          for (int c = 0; c < C; ++c) out[r * W + j][c] = L(v[j * C + c]);
+      }
+    } else {
+      gather_nodes<C>(g, grid, out);
+    }
+  }
+  template <int C, int K = IntPow<W, D>::value>
+  void gather_nodes(const GridSpec<T, D>& g, const T* grid, L (&out)[K][C]) const {
+    for_each_node(g, [&](int k, int32_t off, const L&, const Vec<L, D>&) {
+      for (int c = 0; c < C; ++c) out[k][c] = L::gather(grid, (first + off) * C + c);
+    });
   }
 
   // fn(k, offset, weight, dpos) for every stencil node in Stencil::for_each_node's order, or with WithGrad
@@ -243,14 +275,15 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
   Vec<L, D> grad_x = Vec<L, D>::zero(), sum_wv = Vec<L, D>::zero();
   alignas(64) T grad_grid[K][D][N];  // per node: w (gv + D^-1 gC dpos)
   int32_t offset[K];
+  L grid_v[K][D];
+  st.template load_nodes<D>(g, a.grid_v, grid_v);
   st.template for_each_node<true>(
       g, [&](int k, int32_t off, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
         offset[k] = off;
         const Vec<L, D> h = affine_at(gvp, grad_C_dinv, dpos);
         for (int c = 0; c < D; ++c) (w * h[c]).store(grad_grid[k][c]);
-        const Index node = (st.first + off) * D;
         Vec<L, D> vi;
-        for (int c = 0; c < D; ++c) vi[c] = L::gather(a.grid_v, node + c);
+        for (int c = 0; c < D; ++c) vi[c] = grid_v[k][c];
         L through_w = L(T(0));
         for (int c = 0; c < D; ++c) through_w += vi[c] * h[c];
         for (int c = 0; c < D; ++c) {
@@ -325,12 +358,15 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   Vec<L, D> grad_x = Vec<L, D>::zero(), sum_wgp = Vec<L, D>::zero();
   Mat<L, D> grad_A = Mat<L, D>::zero();
   L grad_m = L(T(0));
+  constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;
+  L grad_grid_mass[K][1], grad_grid_mom[K][D];
+  st.template load_nodes<1>(g, a.grad_grid_mass, grad_grid_mass);
+  st.template load_nodes<D>(g, a.grad_grid_mom, grad_grid_mom);
   st.template for_each_node<true>(
-      g, [&](int, int32_t off, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
-        const Index node = st.first + off;
-        const L gm = L::gather(a.grad_grid_mass, node);
+      g, [&](int k, int32_t, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
+        const L gm = grad_grid_mass[k][0];
         Vec<L, D> gp;
-        for (int c = 0; c < D; ++c) gp[c] = L::gather(a.grad_grid_mom, node * D + c);
+        for (int c = 0; c < D; ++c) gp[c] = grad_grid_mom[k][c];
         const Vec<L, D> momentum = affine_at(mv, A, dpos);
         L gp_dot_contrib = L(T(0));
         for (int c = 0; c < D; ++c) gp_dot_contrib += gp[c] * momentum[c];
@@ -362,15 +398,15 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   const L grad_vol = -dt * dinv * frobenius_dot(grad_A, taup);
 
   // Lanes to the outputs, one particle at a time (see g2p_advect_block).
-  constexpr int K = 2 * D + D * D + 2;
-  alignas(64) T out[K][N];
+  constexpr int Outs = 2 * D + D * D + 2;
+  alignas(64) T out[Outs][N];
   for (int c = 0; c < D; ++c) {
     grad_x[c].store(out[c]);
     grad_v[c].store(out[D + c]);
     for (int d = 0; d < D; ++d) grad_C.m[c][d].store(out[2 * D + c * D + d]);
   }
-  grad_mass.store(out[K - 2]);
-  grad_vol.store(out[K - 1]);
+  grad_mass.store(out[Outs - 2]);
+  grad_vol.store(out[Outs - 1]);
   for (int l = 0; l < valid; ++l) {
     const int64_t p = p0 + l;
     for (int c = 0; c < D; ++c) {
@@ -378,8 +414,8 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
       a.grad_v[p * D + c] = out[D + c][l];
     }
     for (int e = 0; e < D * D; ++e) a.grad_C[p * D * D + e] = out[2 * D + e][l];
-    a.grad_m[p] = out[K - 2][l];
-    a.grad_vol[p] = out[K - 1][l];
+    a.grad_m[p] = out[Outs - 2][l];
+    a.grad_vol[p] = out[Outs - 1][l];
   }
   on_grad_tau(particle, p0, valid, grad_tau);
 }
@@ -418,17 +454,18 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
   constexpr int N = L::N;
   const int64_t p0 = block * N;
   const int valid = int(std::min<int64_t>(N, a.n - p0));
+  constexpr int K = IntPow<BSpline<Order>::kWidth, D>::value;
   const Index particle = Index::iota(p0, a.n - 1);
 
   const Vec<L, D> xp = gather_vec<D>(a.x, particle);
   const LaneStencil<T, D, Order> st(xp, g);
-  const Index first = st.first * D;
+  L grid_v[K][D];
+  st.template load_nodes<D>(g, a.grid_v, grid_v);
   Vec<L, D> vp = Vec<L, D>::zero();
   Mat<L, D> Cp = Mat<L, D>::zero();
-  st.for_each_node(g, [&](int, int32_t off, const L& weight, const Vec<L, D>& dpos) {
-    const Index at = first + off * D;
+  st.for_each_node(g, [&](int k, int32_t, const L& weight, const Vec<L, D>& dpos) {
     for (int c = 0; c < D; ++c) {
-      const L vi = L::gather(a.grid_v, at + c);
+      const L vi = grid_v[k][c];
       vp[c] += weight * vi;
       for (int d = 0; d < D; ++d) Cp.m[c][d] += weight * vi * dpos[d];
     }
@@ -451,8 +488,8 @@ void g2p_advect_block(int64_t block, const G2PLaneArgs<T, D>& a, const GridSpec<
   if (bad != 0) record_first(first_bad, p0 + __builtin_ctz(unsigned(bad)));
 
   // Lanes to the [n, D] / [n, D, D] outputs: through a block-sized buffer, one particle's values at a time.
-  constexpr int K = 2 * D + 2 * D * D;
-  alignas(64) T out[K][N];
+  constexpr int Outs = 2 * D + 2 * D * D;
+  alignas(64) T out[Outs][N];
   for (int c = 0; c < D; ++c) {
     xn[c].store(out[c]);
     vp[c].store(out[D + c]);
