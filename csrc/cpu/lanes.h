@@ -308,16 +308,16 @@ void load_lane_rows(const Rows& rows, Out& out);  // not defined: the callers' `
 #endif
 
 // Where each lane's row of K values starts in an [n, K] array (lane l: row particle.i[l]).
-template <int K, typename T>
+template <typename T>
 struct LaneRowStarts {
   const T* at[LaneRegs<T>::kWidth];
 };
 template <int K, typename T>
-auto particle_rows(const T* a, LaneIndex<T> particle) {
+LaneRowStarts<T> particle_rows(const T* a, LaneIndex<T> particle) {
   constexpr int N = LaneRegs<T>::kWidth;
   alignas(64) int32_t row[N];
   for (int l = 0; l < N; ++l) row[l] = particle.i[l];
-  LaneRowStarts<K, T> r;
+  LaneRowStarts<T> r;
   for (int l = 0; l < N; ++l) r.at[l] = a + int64_t(row[l]) * K;
   return r;
 }
