@@ -1,25 +1,28 @@
-"""float64 / float32 cost of the peer scene, measured in one process with the two dtypes alternated every rollout.
+"""float64 / float32 cost of the peer scene, with the two dtypes alternated every rollout.
 
-    python3 scripts/dtype_ab.py [--grid 128] [--rounds 15] [--threads 1]
+    python3 scripts/dtype_ab.py [--grid 128] [--rounds 15] [--threads 1] [--one-process]
 
 Separate benchmark processes (`python3 -m mpmtorch.bench.step --dtype ...`) on a shared machine differ by more
 than the float64 cost itself: three rounds of them gave 1.59x at 128² forward+backward, five more 1.38x, single
-rounds 0.91-2.15x. Here both runners (mpmtorch.bench.peers.problem.MpmtorchRunner, the peer disk, 200 steps) live in
-one process, and each round times float32 then float64, forward then forward+backward, so a change in the machine's
-speed falls on both alike. It prints the median of the rounds' ratios, their range, and the median time per step.
+rounds 0.91-2.15x. Here the two runners (mpmtorch.bench.peers.problem.MpmtorchRunner, the peer disk, 200 steps) take
+turns: each round times float32 then float64, forward then forward+backward, so a change in the machine's speed falls
+on both alike. It prints the median of the rounds' ratios, their range, and the median time per step.
 
-Alternating the dtypes has a cost of its own: glibc's heap, laid out by one dtype's rollout, hands the other fresh
+Each dtype runs in a worker process of its own (this script with `--worker DTYPE`, one rollout per request line; the
+main process waits while a worker runs), as a user's float32 or float64 job would. With `--one-process` both runners
+share this process, which has a cost of its own: glibc's heap, laid out by one dtype's rollout, hands the other fresh
 pages, and every second float64 forward+backward rollout took ~11,000 minor page faults (its 44 MB of new states) and
-~20% longer, where a float64-only process takes none after its first rollouts. So each rollout's page faults are
-counted (getrusage), and the ratio is printed a second time over the rounds in which neither rollout took more than
-FAULTS_ALLOWED of them.
+~20% longer. Either way each rollout's page faults are counted (getrusage), and the ratio is printed a second time
+over the rounds in which neither rollout took more than FAULTS_ALLOWED of them.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
+import subprocess
 import sys
 import time
 
@@ -35,24 +38,101 @@ def minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def measure(grid: int, rounds: int, threads: int, steps: int = 200) -> tuple[dict, dict]:
+def measure(grid: int, rounds: int, threads: int, steps: int = 200, one_process: bool = False) -> tuple[dict, dict]:
     """({(dtype, "fwd" | "fb"): [seconds per rollout, one per round]}, the same with the rollouts' minor page
-    faults) for the 2D peer disk on `grid` cells."""
-    scene = build_peer_scene(2, grid, steps)
-    runners = {d: MpmtorchRunner(scene, d, threads) for d in DTYPES}
-    for r in runners.values():  # warm-up: first-call costs out of the timings
-        r.forward()
-        r.forward_backward()
-    times = {(d, m): [] for d in DTYPES for m in ("fwd", "fb")}
-    faults = {key: [] for key in times}
-    for _ in range(rounds):
-        for d, r in runners.items():
-            for mode, run in (("fwd", r.forward), ("fb", r.forward_backward)):
-                faults_before, start = minor_faults(), time.perf_counter()
-                run()
-                times[(d, mode)].append(time.perf_counter() - start)
-                faults[(d, mode)].append(minor_faults() - faults_before)
-    return times, faults
+    faults) for the 2D peer disk on `grid` cells: each round times float32 then float64, forward then
+    forward+backward, each dtype in a worker process of its own (or both here with one_process)."""
+    runners = _local_runners(grid, steps, threads) if one_process else _worker_runners(grid, steps, threads)
+    try:
+        times = {(d, m): [] for d in DTYPES for m in ("fwd", "fb")}
+        faults = {key: [] for key in times}
+        for _ in range(rounds):
+            for d in DTYPES:
+                for mode in ("fwd", "fb"):
+                    seconds, count = runners[d](mode)
+                    times[(d, mode)].append(seconds)
+                    faults[(d, mode)].append(count)
+        return times, faults
+    finally:
+        for run in runners.values():
+            run(None)
+
+
+def _timed(runner: MpmtorchRunner, mode: str) -> tuple[float, int]:
+    """(seconds, minor page faults) of one rollout of `runner`, forward ("fwd") or forward+backward ("fb")."""
+    run = runner.forward if mode == "fwd" else runner.forward_backward
+    faults_before, start = minor_faults(), time.perf_counter()
+    run()
+    return time.perf_counter() - start, minor_faults() - faults_before
+
+
+def _warmed_runner(dtype: str, grid: int, steps: int, threads: int) -> MpmtorchRunner:
+    runner = MpmtorchRunner(build_peer_scene(2, grid, steps), dtype, threads)
+    runner.forward()  # warm-up: first-call costs out of the timings
+    runner.forward_backward()
+    return runner
+
+
+def _local_runners(grid: int, steps: int, threads: int) -> dict:
+    """{dtype: run(mode) -> (seconds, faults); run(None) closes} with both runners in this process."""
+    runners = {d: _warmed_runner(d, grid, steps, threads) for d in DTYPES}
+    return {d: (lambda mode, r=r: None if mode is None else _timed(r, mode)) for d, r in runners.items()}
+
+
+def _worker_runners(grid: int, steps: int, threads: int) -> dict:
+    """{dtype: run(mode) -> (seconds, faults); run(None) ends the worker}, one worker process per dtype, talking
+    one line per request over its stdin / stdout."""
+    args = ["--grid", str(grid), "--threads", str(threads), "--steps", str(steps)]
+    workers = {d: subprocess.Popen([sys.executable, os.path.abspath(__file__), *args, "--worker", d],
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+               for d in DTYPES}
+
+    def reply(d: str) -> str:
+        line = workers[d].stdout.readline()
+        if not line:
+            raise RuntimeError(f"the {d} worker process ended early (exit status {workers[d].wait()}); its error "
+                               "is printed above")
+        return line.strip()
+
+    try:
+        for d in DTYPES:
+            if reply(d) != "ready":
+                raise RuntimeError(f"the {d} worker process did not start as expected")
+    except BaseException:
+        for proc in workers.values():  # none left waiting on its stdin
+            proc.kill()
+            proc.wait()
+        raise
+
+    def runner(d: str):
+        def run(mode):
+            proc = workers[d]
+            if mode is None:
+                if proc.poll() is None:
+                    proc.stdin.write("quit\n")
+                    proc.stdin.flush()
+                proc.wait(timeout=60)
+                return None
+            proc.stdin.write(mode + "\n")
+            proc.stdin.flush()
+            seconds, count = reply(d).split()
+            return float(seconds), int(count)
+        return run
+
+    return {d: runner(d) for d in DTYPES}
+
+
+def worker(dtype: str, grid: int, steps: int, threads: int) -> int:
+    """The worker side of _worker_runners: one warmed runner, one rollout per request line."""
+    runner = _warmed_runner(dtype, grid, steps, threads)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        mode = line.strip()
+        if mode == "quit":
+            break
+        seconds, count = _timed(runner, mode)
+        print(f"{seconds!r} {count}", flush=True)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,11 +140,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", type=int, default=128, help="cells per axis of the peer disk (default 128)")
     parser.add_argument("--rounds", type=int, default=15, help="alternated rounds (default 15)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--steps", type=int, default=200, help="steps a rollout (default 200, the peer scene's)")
+    parser.add_argument("--one-process", action="store_true",
+                        help="both dtypes in this process (their heaps interact: see above)")
+    parser.add_argument("--worker", choices=DTYPES, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.grid < 16 or args.rounds < 1 or args.threads < 1:
-        parser.error("--grid must be >= 16, --rounds and --threads >= 1")
-    steps = 200
-    times, faults = measure(args.grid, args.rounds, args.threads, steps)
+    if args.grid < 16 or args.rounds < 1 or args.threads < 1 or args.steps < 1:
+        parser.error("--grid must be >= 16, --rounds, --threads and --steps >= 1")
+    if args.worker:
+        return worker(args.worker, args.grid, args.steps, args.threads)
+    steps = args.steps
+    times, faults = measure(args.grid, args.rounds, args.threads, steps, one_process=args.one_process)
+    where = "in one process" if args.one_process else "one worker process per dtype"
+    print(f"{where}, rounds alternated")
     for mode, label in (("fwd", "forward"), ("fb", "forward+backward")):
         ratios = [b / a for a, b in zip(times[("float32", mode)], times[("float64", mode)])]
         per_step = {d: statistics.median(times[(d, mode)]) * 1e3 / steps for d in DTYPES}
