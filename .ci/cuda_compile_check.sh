@@ -6,8 +6,6 @@
 # build/ are never touched. Fails (non-zero) if compiling or linking fails, or if the built library lacks the CUDA
 # kernels or their dispatcher registrations.
 #
-# `--venv-only`: make (or check) the venv and stop; .ci/run does that in the background while the CPU build compiles.
-#
 # Environment (all optional):
 #   MPMTORCH_NVCC          nvcc to use (default /usr/local/cuda-13.0/bin/nvcc; CUDA_HOME is its toolkit root, not
 #                          /usr/local, whose bin/nvcc is only a wrapper script)
@@ -60,7 +58,6 @@ else
   venv_ok || { echo "cuda_compile_check: $VENV does not hold torch $TORCH_PIN with CUDA after install" >&2; exit 1; }
 fi
 echo "cuda_compile_check: venv ready after $(( $(date +%s) - start )) s"
-[ "${1:-}" = "--venv-only" ] && exit 0
 
 PY="$VENV/bin/python"
 SITE="$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
