@@ -1,12 +1,12 @@
 """float64 / float32 cost of the peer scene, with the two dtypes alternated every rollout.
 
-    python3 scripts/dtype_ab.py [--grid 128] [--rounds 15] [--threads 1] [--one-process]
+    python3 scripts/dtype_ab.py [--grid 128] [--rounds 15] [--threads 1] [--one-process] [--dim 3 --grid 32]
 
 Separate benchmark processes (`python3 -m mpmtorch.bench.step --dtype ...`) on a shared machine differ by more
 than the float64 cost itself: three rounds of them gave 1.59x at 128² forward+backward, five more 1.38x, single
-rounds 0.91-2.15x. Here the two runners (mpmtorch.bench.peers.problem.MpmtorchRunner, the peer disk, 200 steps) take
-turns: each round times float32 then float64, forward then forward+backward, so a change in the machine's speed falls
-on both alike. It prints the median of the rounds' ratios, their range, and the median time per step.
+rounds 0.91-2.15x. Here the two runners (mpmtorch.bench.peers.problem.MpmtorchRunner: the peer disk, 200 steps, or
+with `--dim 3` the peer ball, 100) take turns: each round times float32 then float64, forward then forward+backward,
+so a change in the machine's speed falls on both alike. It prints the median of the rounds' ratios, their range, and the median time per step.
 
 Each dtype runs in a worker process of its own (this script with `--worker DTYPE`, one rollout per request line; the
 main process waits while a worker runs), as a user's float32 or float64 job would. With `--one-process` both runners
@@ -38,11 +38,12 @@ def minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def measure(grid: int, rounds: int, threads: int, steps: int = 200, one_process: bool = False) -> tuple[dict, dict]:
+def measure(grid: int, rounds: int, threads: int, steps: int = 200, one_process: bool = False,
+            dim: int = 2) -> tuple[dict, dict]:
     """({(dtype, "fwd" | "fb"): [seconds per rollout, one per round]}, the same with the rollouts' minor page
-    faults) for the 2D peer disk on `grid` cells: each round times float32 then float64, forward then
+    faults) for the peer disk (dim 2) or ball (dim 3) on `grid` cells an axis: each round times float32 then float64, forward then
     forward+backward, each dtype in a worker process of its own (or both here with one_process)."""
-    runners = _local_runners(grid, steps, threads) if one_process else _worker_runners(grid, steps, threads)
+    runners = (_local_runners if one_process else _worker_runners)(dim, grid, steps, threads)
     try:
         times = {(d, m): [] for d in DTYPES for m in ("fwd", "fb")}
         faults = {key: [] for key in times}
@@ -66,23 +67,23 @@ def _timed(runner: MpmtorchRunner, mode: str) -> tuple[float, int]:
     return time.perf_counter() - start, minor_faults() - faults_before
 
 
-def _warmed_runner(dtype: str, grid: int, steps: int, threads: int) -> MpmtorchRunner:
-    runner = MpmtorchRunner(build_peer_scene(2, grid, steps), dtype, threads)
+def _warmed_runner(dtype: str, dim: int, grid: int, steps: int, threads: int) -> MpmtorchRunner:
+    runner = MpmtorchRunner(build_peer_scene(dim, grid, steps), dtype, threads)
     runner.forward()  # warm-up: first-call costs out of the timings
     runner.forward_backward()
     return runner
 
 
-def _local_runners(grid: int, steps: int, threads: int) -> dict:
+def _local_runners(dim: int, grid: int, steps: int, threads: int) -> dict:
     """{dtype: run(mode) -> (seconds, faults); run(None) closes} with both runners in this process."""
-    runners = {d: _warmed_runner(d, grid, steps, threads) for d in DTYPES}
+    runners = {d: _warmed_runner(d, dim, grid, steps, threads) for d in DTYPES}
     return {d: (lambda mode, r=r: None if mode is None else _timed(r, mode)) for d, r in runners.items()}
 
 
-def _worker_runners(grid: int, steps: int, threads: int) -> dict:
+def _worker_runners(dim: int, grid: int, steps: int, threads: int) -> dict:
     """{dtype: run(mode) -> (seconds, faults); run(None) ends the worker}, one worker process per dtype, talking
     one line per request over its stdin / stdout."""
-    args = ["--grid", str(grid), "--threads", str(threads), "--steps", str(steps)]
+    args = ["--dim", str(dim), "--grid", str(grid), "--threads", str(threads), "--steps", str(steps)]
     workers = {d: subprocess.Popen([sys.executable, os.path.abspath(__file__), *args, "--worker", d],
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
                for d in DTYPES}
@@ -122,9 +123,9 @@ def _worker_runners(grid: int, steps: int, threads: int) -> dict:
     return {d: runner(d) for d in DTYPES}
 
 
-def worker(dtype: str, grid: int, steps: int, threads: int) -> int:
+def worker(dtype: str, dim: int, grid: int, steps: int, threads: int) -> int:
     """The worker side of _worker_runners: one warmed runner, one rollout per request line."""
-    runner = _warmed_runner(dtype, grid, steps, threads)
+    runner = _warmed_runner(dtype, dim, grid, steps, threads)
     print("ready", flush=True)
     for line in sys.stdin:
         mode = line.strip()
@@ -137,26 +138,29 @@ def worker(dtype: str, grid: int, steps: int, threads: int) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--grid", type=int, default=128, help="cells per axis of the peer disk (default 128)")
+    parser.add_argument("--dim", type=int, choices=(2, 3), default=2, help="the peer disk (2, default) or ball (3)")
+    parser.add_argument("--grid", type=int, default=128, help="cells per axis (default 128)")
     parser.add_argument("--rounds", type=int, default=15, help="alternated rounds (default 15)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--steps", type=int, default=200, help="steps a rollout (default 200, the peer scene's)")
+    parser.add_argument("--steps", type=int, help="steps a rollout (default: the peer benchmark's, 200 in 2D, 100 in 3D)")
     parser.add_argument("--one-process", action="store_true",
                         help="both dtypes in this process (their heaps interact: see above)")
     parser.add_argument("--worker", choices=DTYPES, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.steps is None:
+        args.steps = 200 if args.dim == 2 else 100
     if args.grid < 16 or args.rounds < 1 or args.threads < 1 or args.steps < 1:
         parser.error("--grid must be >= 16, --rounds, --threads and --steps >= 1")
     if args.worker:
-        return worker(args.worker, args.grid, args.steps, args.threads)
+        return worker(args.worker, args.dim, args.grid, args.steps, args.threads)
     steps = args.steps
-    times, faults = measure(args.grid, args.rounds, args.threads, steps, one_process=args.one_process)
+    times, faults = measure(args.grid, args.rounds, args.threads, steps, one_process=args.one_process, dim=args.dim)
     where = "in one process" if args.one_process else "one worker process per dtype"
     print(f"{where}, rounds alternated")
     for mode, label in (("fwd", "forward"), ("fb", "forward+backward")):
         ratios = [b / a for a, b in zip(times[("float32", mode)], times[("float64", mode)])]
         per_step = {d: statistics.median(times[(d, mode)]) * 1e3 / steps for d in DTYPES}
-        print(f"{args.grid}², {args.threads} thread(s), {label}: float64 / float32 {statistics.median(ratios):.2f}x "
+        print(f"{args.grid}{'²' if args.dim == 2 else '³'}, {args.threads} thread(s), {label}: float64 / float32 {statistics.median(ratios):.2f}x "
               f"(rounds {min(ratios):.2f}-{max(ratios):.2f}x); {per_step['float32']:.3f} / {per_step['float64']:.3f} "
               f"ms a step, median of {args.rounds}")
         clean = [r for r, f32, f64 in zip(ratios, faults[("float32", mode)], faults[("float64", mode)])

@@ -36,6 +36,13 @@ def test_it_prints_the_ratio_over_all_rounds_and_over_the_fault_free_ones(capsys
     assert out.startswith("one worker process per dtype"), out
 
 
+def test_the_3d_ball_runs_in_its_workers(capsys):
+    ab = load_script()
+    assert ab.main(["--dim", "3", "--grid", "16", "--rounds", "1", "--steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "16³, 1 thread(s), forward+backward: float64 / float32" in out, out
+
+
 def test_the_workers_are_separate_processes_and_end_with_the_measure():
     """Each dtype's rollouts run in a child process of its own (not this one), and no worker outlives measure()."""
     ab = load_script()
