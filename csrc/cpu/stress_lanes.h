@@ -32,14 +32,57 @@ bool stress_lanes_fit(int64_t n) {
   return n * D * D < INT32_MAX;
 }
 
+// A 3D block's polar decomposition as its stress evaluated it (closest_rotation_3d's R, V and sigma), kept for the
+// stress VJP of the same block, which then does not decompose F again: the cyclic Jacobi sweeps and the refinement
+// are most of a 3D fixed-corotated stress, and float64 takes more sweeps to converge than float32. Kept
+// value-major, `values[e * stride + p]` for the kValues values e of particle p (stride: the particle count rounded up
+// to whole blocks), so a block's lanes are one load per value; a part-filled block stores its unused lanes too (the
+// last particle repeated), and every lane the VJP loads is written.
+template <typename T>
+struct KeptRotations {
+  static constexpr int kValues = 9 + 9 + 3;  // R, V, sigma
+  T* values = nullptr;
+  int64_t stride = 0;
+
+  void store(int64_t p0, const Mat<Lanes<T>, 3>& R, const Mat<Lanes<T>, 3>& V, const Lanes<T> (&sigma)[3]) const {
+    for (int e = 0; e < 9; ++e) {
+      R.m[e / 3][e % 3].store(values + e * stride + p0);
+      V.m[e / 3][e % 3].store(values + (9 + e) * stride + p0);
+    }
+    for (int i = 0; i < 3; ++i) sigma[i].store(values + (18 + i) * stride + p0);
+  }
+  void load(int64_t p0, Mat<Lanes<T>, 3>& R, Mat<Lanes<T>, 3>& V, Lanes<T> (&sigma)[3]) const {
+    using Regs = LaneRegs<T>;
+    for (int e = 0; e < 9; ++e) {
+      R.m[e / 3][e % 3] = Lanes<T>(Regs::load(values + e * stride + p0));
+      V.m[e / 3][e % 3] = Lanes<T>(Regs::load(values + (9 + e) * stride + p0));
+    }
+    for (int i = 0; i < 3; ++i) sigma[i] = Lanes<T>(Regs::load(values + (18 + i) * stride + p0));
+  }
+  // Values a buffer of n particles needs.
+  static int64_t size(int64_t n) { return kValues * padded(n); }
+  static int64_t padded(int64_t n) { return (n + Lanes<T>::N - 1) / Lanes<T>::N * Lanes<T>::N; }
+};
+
 // tau of particles p0 .. p0 + count - 1 (1 <= count <= the lane count), all fixed-corotated. A part-filled block
-// repeats its last particle in the unused lanes and stores nothing from them.
+// repeats its last particle in the unused lanes and stores nothing from them to tau. In 3D, `kept` (where given)
+// receives the block's polar decomposition.
 template <typename T, int D>
-void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t p0, int count, T* tau) {
+void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t p0, int count, T* tau,
+                                  const KeptRotations<T>* kept = nullptr) {
   using L = Lanes<T>;
   const LaneIndex<T> particle = LaneIndex<T>::iota(p0, p0 + count - 1);
-  const Mat<L, D> t = fixed_corotated_stress(gather_mat<D>(F, particle), L::gather(mu, particle),
-                                             L::gather(lam, particle));
+  const Mat<L, D> Fp = gather_mat<D>(F, particle);
+  const L mup = L::gather(mu, particle), lamp = L::gather(lam, particle);
+  Mat<L, D> t;
+  if constexpr (D == 3) {
+    Mat<L, 3> R, V;
+    L sigma[3];
+    t = fixed_corotated_stress_3d(Fp, mup, lamp, R, V, sigma);
+    if (kept != nullptr) kept->store(p0, R, V, sigma);
+  } else {
+    t = fixed_corotated_stress(Fp, mup, lamp);
+  }
   for (int l = 0; l < count; ++l)
     for (int e = 0; e < D * D; ++e) tau[(p0 + l) * D * D + e] = t.m[e / D][e % D].v[l];
 }
@@ -49,9 +92,9 @@ void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t
 // substep's stress pass both take their blocks through it.
 template <typename T, int D>
 bool fixed_corotated_stress_if_uniform(const int32_t* material, const T* F, const T* mu, const T* lam, int64_t p0,
-                                       int count, T* tau) {
+                                       int count, T* tau, const KeptRotations<T>* kept = nullptr) {
   if (!all_fixed_corotated(material, p0, count)) return false;
-  fixed_corotated_stress_block<T, D>(F, mu, lam, p0, count, tau);
+  fixed_corotated_stress_block<T, D>(F, mu, lam, p0, count, tau, kept);
   return true;
 }
 

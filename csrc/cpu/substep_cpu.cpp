@@ -85,6 +85,10 @@ struct StressSource {
   const T* F = nullptr;
   T* keep = nullptr;
   std::atomic<int64_t>* first_undefined = nullptr;  // the first particle whose built-in stress is undefined
+#if defined(MPMTORCH_CPU_LANES)
+  // Where given (the 3D backward), the fixed-corotated blocks also keep their polar decomposition for the P2G VJP.
+  const KeptRotations<T>* rotations = nullptr;
+#endif
 
   // Always inlined (MPM_HOST_DEVICE): called out of line, the P2G loop spilled and reloaded its stencil around it.
   MPM_HOST_DEVICE Mat<T, D> at(int64_t p) const {
@@ -111,7 +115,8 @@ struct StressSource {
     constexpr int64_t N = Lanes<T>::N;
     for (int64_t p0 = (begin + N - 1) / N * N; p0 < end; p0 += N) {
       const int count = int(std::min<int64_t>(N, n - p0));
-      if (fixed_corotated_stress_if_uniform<T, D>(elastic->material, F, elastic->mu, elastic->lam, p0, count, keep))
+      if (fixed_corotated_stress_if_uniform<T, D>(elastic->material, F, elastic->mu, elastic->lam, p0, count, keep,
+                                                  rotations))
         continue;
       for (int64_t p = p0; p < p0 + count; ++p) at(p);  // at() stores to keep
     }
@@ -261,18 +266,30 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
   const trace::Span span(trace::kBackward, "substep_backward");
   Status st;
   const int64_t nodes = g.num_nodes();
+#if defined(MPMTORCH_CPU_LANES)
+  const bool lanes = lanes_fit<T, D>(s.n, nodes);
+  // 3D: the recomputed stress keeps its blocks' polar decompositions, so the stress VJP in the P2G VJP below does not
+  // decompose F a second time (README, Speed: "The 3D rotation kept for its VJP").
+  const bool keep_rotations = D == 3 && elastic != nullptr && lanes;
+  const size_t kept_rotations = keep_rotations ? size_t(KeptRotations<T>::size(s.n)) : 0;
+#else
+  const bool lanes = false;
+  const size_t kept_rotations = 0;
+#endif
   const size_t kept_stress = elastic != nullptr ? size_t(s.n) * D * D : 0;
-  const Scratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress);
+  const Scratch<T> scratch(size_t(nodes) * (2 + 4 * D) + kept_stress + kept_rotations);
   T* const grid_mass = scratch.data();
   T* const grid_mom = grid_mass + nodes;
   T* const grid_v = grid_mom + nodes * D;
   T* const stress_kept = elastic != nullptr ? grid_mass + size_t(nodes) * (2 + 4 * D) : nullptr;
   std::atomic<int64_t> first_undefined{s.n};
-  const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined};
 #if defined(MPMTORCH_CPU_LANES)
-  const bool lanes = lanes_fit<T, D>(s.n, nodes);
+  const KeptRotations<T> rotations{grid_mass + size_t(nodes) * (2 + 4 * D) + kept_stress,
+                                   KeptRotations<T>::padded(s.n)};
+  const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined,
+                                  keep_rotations ? &rotations : nullptr};
 #else
-  const bool lanes = false;
+  const StressSource<T, D> stress{s.tau, elastic, F, stress_kept, &first_undefined};
 #endif
   NodeBox<D> active;
   const auto bins = stencil_bins<T, D, Order>(s.x, s.n, g, st, &active,
@@ -362,8 +379,20 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
       if (elastic != nullptr && all_fixed_corotated(elastic->material, ps, valid)) {
         Mat<L, D> grad_F_stress;
         L grad_mu, grad_lam;
-        fixed_corotated_stress_vjp(gather_mat<D>(F, particle), L::gather(elastic->mu, particle),
-                                   L::gather(elastic->lam, particle), grad_tau, grad_F_stress, grad_mu, grad_lam);
+        const Mat<L, D> Fp = gather_mat<D>(F, particle);
+        const L mup = L::gather(elastic->mu, particle), lamp = L::gather(elastic->lam, particle);
+        if constexpr (D == 3) {
+          if (keep_rotations) {  // the stress pass kept this block's decomposition (the same blocks: p0 = b N)
+            Mat<L, 3> R, V;
+            L sigma[3];
+            rotations.load(p0, R, V, sigma);
+            fixed_corotated_stress_3d_vjp(Fp, mup, lamp, grad_tau, R, V, sigma, grad_F_stress, grad_mu, grad_lam);
+          } else {
+            fixed_corotated_stress_vjp(Fp, mup, lamp, grad_tau, grad_F_stress, grad_mu, grad_lam);
+          }
+        } else {
+          fixed_corotated_stress_vjp(Fp, mup, lamp, grad_tau, grad_F_stress, grad_mu, grad_lam);
+        }
         for (int l = 0; l < valid; ++l) {
           const int64_t p = p0 + l;
           for (int e = 0; e < D * D; ++e) gF[p * D * D + e] += grad_F_stress.m[e / D][e % D].v[l];

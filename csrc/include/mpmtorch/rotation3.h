@@ -303,10 +303,13 @@ MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d_vjp(const Mat<T, 3>& R, const Mat<
 
 // Fixed-corotated (material 0) in 3D, tau = P F^T, and its VJP: straight-line code, so the same source runs per
 // particle and on a block of particles in SIMD lanes (csrc/cpu/lanes.h), as the 2D one in material.h.
+// Also returns the rotation's R, V and sigma (closest_rotation_3d), which the VJP below can take instead of
+// decomposing F again: the same values, so the same bits.
 template <typename T>
-MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam) {
+MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& R, Mat<T, 3>& V,
+                                                    T sigma[3]) {
   const T J = det_3d(F);
-  const Mat<T, 3> R = closest_rotation_3d(F);
+  R = closest_rotation_3d(F, V, sigma);
   const Mat<T, 3> cof = cofactor_3d(F);
   Mat<T, 3> P;
   for (int i = 0; i < 3; ++i)
@@ -315,13 +318,19 @@ MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T 
 }
 
 template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam) {
+  Mat<T, 3> R, V;
+  T sigma[3];
+  return fixed_corotated_stress_3d(F, mu, lam, R, V, sigma);
+}
+
+// The VJP given F's R, V and sigma from closest_rotation_3d (or the stress above).
+template <typename T>
 MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
+                                                   const Mat<T, 3>& R, const Mat<T, 3>& V, const T sigma[3],
                                                    Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
   const T J = det_3d(F);
   const Mat<T, 3> cof = cofactor_3d(F);
-  Mat<T, 3> V;
-  T sigma[3];
-  const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
   Mat<T, 3> P, FmR;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
@@ -340,6 +349,15 @@ MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T l
                         lam * (gP_cof * cof.m[i][j] + (J - T(1)) * dcof.m[i][j]);
   grad_mu = frobenius_dot(GP, FmR);
   grad_lam = (J - T(1)) * gP_cof;
+}
+
+template <typename T>
+MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
+                                                   Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+  Mat<T, 3> V;
+  T sigma[3];
+  const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
+  fixed_corotated_stress_3d_vjp(F, mu, lam, G, R, V, sigma, grad_F, grad_mu, grad_lam);
 }
 
 // Returns false where the material is undefined (neo-Hookean with J <= 0); tau is then left as zero.
