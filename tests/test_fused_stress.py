@@ -1,8 +1,8 @@
 """The stress fused into the substep (the substep_elastic op, issue #12): a rollout with the built-in materials runs
 one op per step whose kernel evaluates the stress of F itself (before P2G, into scratch) and pulls dL/dtau back
 through it inside the P2G VJP. It must give what the stress op followed by the substep op gives
-(Simulator.fuse_stress = False), forward and gradients (the simulator fuses in 2D, and in 3D without gradients:
-Simulator.fuses_stress), report an undefined stress as the stress op does, and gradcheck in float64 in 3D (the 2D
+(Simulator.fuse_stress = False), forward and gradients (the simulator fuses in 2D, in 3D without gradients, and in
+3D with gradients where the fused backward decomposes F once: Simulator.fuses_stress), report an undefined stress as the stress op does, and gradcheck in float64 in 3D (the 2D
 op is in the generic op tests of test_ops.py).
 """
 
@@ -16,8 +16,9 @@ from mpmtorch import FControl, FixedCorotated, Fluid, Grid, NeoHookean, Particle
 from mpmtorch.ops import reference
 from mpmtorch.ops.errors import InvalidMaterialError, UndefinedStressError
 from mpmtorch.ops.params import SubstepParams
+from mpmtorch.physics.simulator import fused_3d_backward_decomposes_once
 
-from conftest import check_elastic_op_against_twin
+from conftest import check_elastic_op_against_twin, min_particles_for_threads
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -52,13 +53,18 @@ def loss_and_grads(sim: Simulator, p: Particles, steps: int):
     return final, loss.detach(), dict(zip([*leaves, "U"], grads))
 
 
-# 2D only: in 3D with gradients the simulator runs the two ops either way (Simulator.fuses_stress), so the
-# comparison could not fail there; the 3D fused op's gradients are checked by the gradcheck and the reference
-# comparison below, and its forward in a rollout by test_where_the_step_fuses_the_stress.
-@pytest.mark.parametrize("dim", [2])
+# 3D with gradients only where the simulator fuses there (the CPU kernels with lanes): elsewhere it runs the two ops
+# either way, so the comparison could not fail; the 3D fused op's gradients are also checked by the gradcheck and the
+# reference comparison below.
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
 def test_fused_rollout_matches_stress_then_substep(dim, dtype):
     grid, p = body(dim, dtype)
+    if dim == 3:
+        # all fixed-corotated but every seventh particle: blocks in lanes (kept rotations) and blocks per particle
+        p.material = torch.where(torch.arange(p.n) % 7 == 3, 1, 0)
+        if not fused_3d_backward_decomposes_once(p.x.device):
+            pytest.skip("these CPU kernels decompose F twice in a fused 3D backward: the simulator runs two ops")
     sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0, -9.8, 0.0)[:dim],
                     dt_policy="ignore")
     assert sim.fuses_stress(sim.prepare(p))
@@ -77,8 +83,9 @@ def test_fused_rollout_matches_stress_then_substep(dim, dtype):
 
 
 def test_where_the_step_fuses_the_stress():
-    """2D: always (built-in, non-hardening materials); 3D: without gradients only (with them the two ops' saved
-    stress spares the backward a second 3D rotation). A 3D rollout without gradients matches the two ops."""
+    """2D: always (built-in, non-hardening materials); 3D: without gradients, and with them where the fused
+    backward decomposes F once (elsewhere the two ops' saved stress spares the backward a second 3D rotation). A 3D
+    rollout without gradients matches the two ops."""
     for dim in (2, 3):
         grid, p = body(dim, F64)
         sim = Simulator(grid, [FixedCorotated(), NeoHookean(), Fluid()], dt=2e-4, gravity=(0.0,) * dim,
@@ -86,7 +93,7 @@ def test_where_the_step_fuses_the_stress():
         b = sim.prepare(p)
         with torch.no_grad():
             assert sim.fuses_stress(b)
-        assert sim.fuses_stress(b) == (dim == 2)
+        assert sim.fuses_stress(b) == (dim == 2 or fused_3d_backward_decomposes_once(p.x.device))
         sim.fuse_stress = False
         assert not sim.fuses_stress(b)
     grid, p = body(3, F64)
@@ -128,6 +135,72 @@ def _op_args(dim: int, n: int = 40, seed: int = 2):
 def test_gradcheck_substep_elastic_3d():
     tensors, tail = _op_args(3, n=24)
     check_elastic_op_against_twin(torch.ops.mpmtorch.substep_elastic, reference.substep_elastic, tensors, tail)
+
+
+def _fixed_corotated_blocks(n: int) -> torch.Tensor:
+    """Materials for the kept-rotation path: all fixed-corotated (blocks of 8 float32 or 4 float64 lanes in its
+    stress pass keep their polar decomposition for the stress VJP) but particle 5 (neo-Hookean: its block runs per
+    particle in both passes); n not a multiple of 8 leaves a part-filled last block."""
+    material = torch.zeros(n, dtype=torch.int32)
+    material[5] = 1
+    return material
+
+
+def test_gradcheck_substep_elastic_3d_with_kept_rotations():
+    """The fused 3D backward's stress VJP reads the rotation its stress pass kept (csrc/cpu/stress_lanes.h,
+    KeptRotations) for blocks all of fixed-corotated material: gradcheck, and the gradients of a random cotangent
+    against the pure-torch twin's, float64. (Not check_elastic_op_against_twin: its 1e-12 bound on the outputs is
+    for mixed bodies; the lanes' Jacobi rotation puts this body's C' 6.6e-13 from the twin's, as before the kept
+    rotations.)"""
+    tensors, tail = _op_args(3, n=27)
+    tensors["material"] = _fixed_corotated_blocks(27)
+    names = ("x", "v", "C", "F", "mu", "lam")
+    leaves = [tensors[k].detach().clone().requires_grad_(True) for k in names]
+
+    def args(ts):
+        given = dict(zip(names, ts))
+        return (*(given.get(k, tensors[k]) for k in tensors), *tail)
+
+    assert torch.autograd.gradcheck(lambda *ts: torch.ops.mpmtorch.substep_elastic(*args(ts)), leaves, eps=1e-6,
+                                    atol=1e-6, rtol=1e-5)
+    out_c = torch.ops.mpmtorch.substep_elastic(*args(leaves))
+    out_r = reference.substep_elastic(*args(leaves))
+    cot = [torch.randn(o.shape, generator=torch.Generator().manual_seed(5 + i), dtype=F64) for i, o in enumerate(out_c)]
+    for name, a, b in zip(names, torch.autograd.grad(out_c, leaves, cot), torch.autograd.grad(out_r, leaves, cot)):
+        assert float((a - b).norm() / b.norm()) <= 1e-10, name
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
+def test_kept_rotations_give_the_two_ops_gradients_and_any_thread_counts_bits(dtype):
+    """3D: substep_elastic's gradients (kept rotations) against the stress op then the substep op (whose backward
+    decomposes F again), and with 2 threads the same bits as with 1 (enough particles for the op to use them)."""
+    n = min_particles_for_threads() + 203
+    tensors, tail = _op_args(3, n=n, seed=7)
+    tensors["material"] = _fixed_corotated_blocks(n)
+    tensors = {k: (t.to(dtype) if t.is_floating_point() else t) for k, t in tensors.items()}
+    names = ("x", "v", "C", "F", "mu", "lam", "mass", "vol")
+
+    def grads(fused: bool, threads: int):
+        torch.set_num_threads(threads)
+        leaves = {k: tensors[k].detach().clone().requires_grad_(True) for k in names}
+        if fused:
+            out = torch.ops.mpmtorch.substep_elastic(leaves["x"], leaves["v"], leaves["C"], leaves["F"], leaves["mu"],
+                                                     leaves["lam"], tensors["material"], leaves["mass"],
+                                                     leaves["vol"], *tail)
+        else:
+            tau = mpmtorch.kirchhoff_stress(leaves["F"], leaves["mu"], leaves["lam"], tensors["material"])
+            out = torch.ops.mpmtorch.substep(leaves["x"], leaves["v"], leaves["C"], leaves["F"], tau, leaves["mass"],
+                                             leaves["vol"], *tail)
+        cot = [torch.randn(o.shape, generator=torch.Generator().manual_seed(11 + i), dtype=F64).to(dtype)
+               for i, o in enumerate(out)]
+        return torch.autograd.grad(out, list(leaves.values()), cot)
+
+    fused_1t, fused_2t, two_ops = grads(True, 1), grads(True, 2), grads(False, 1)
+    torch.set_num_threads(1)
+    tol = 1e-4 if dtype == torch.float32 else 1e-11
+    for name, a, b, c in zip(names, fused_1t, fused_2t, two_ops):
+        assert torch.equal(a, b), name
+        assert float((a - c).norm() / c.norm()) <= tol, name
 
 
 @pytest.mark.parametrize("dim", [2, 3])

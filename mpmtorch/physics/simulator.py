@@ -84,6 +84,24 @@ def _det(F: torch.Tensor) -> torch.Tensor:
         return F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
     return torch.linalg.det(F)
 
+def fused_3d_backward_decomposes_once(device: torch.device) -> bool:
+    """Whether the fused op's 3D backward on `device` decomposes F once: its stress pass keeps each SIMD block's
+    rotation for the stress VJP (csrc/cpu/stress_lanes.h, KeptRotations), which the CPU kernels with lanes do (every
+    level but baseline, unless the build has MPMTORCH_IDENTICAL_LEVELS); the baseline level and CUDA decompose F
+    again in the VJP."""
+    if device.type != "cpu":
+        return False
+    from ..ops import extension
+
+    if extension.cpu_kernel_level() in (None, "baseline"):
+        return False
+    try:
+        from .. import _build_info
+    except ImportError:  # a build without its record
+        return False
+    return not getattr(_build_info, "IDENTICAL_LEVELS", False)
+
+
 @dataclass
 class Body:
     """Per-particle constants of one rollout, derived from Particles (mu and lam stay differentiable in E, nu), and
@@ -575,15 +593,18 @@ class Simulator(nn.Module):
         """Whether a step runs the stress inside the substep op (``substep_elastic``: one op and one autograd node
         per step, the stress recomputed in the backward instead of saved) rather than the stress op and then the
         substep op. It does where every particle's stress is a compiled material's and none hardens (the stress is
-        a function of F, mu and lam alone), in 2D, and in 3D without gradients. In 3D with gradients the two ops run:
-        the fused backward evaluates the 3D closest rotation (a Jacobi SVD) twice per particle, where the two ops'
-        backward reads the saved stress (36 more bytes per particle-step). With the Jacobi SVD one particle at a time
-        (~0.5 us) a 3,648-particle ball's forward+backward took 12.0-12.9 ms a step fused against 9.2-10.1 ms; with
-        it in SIMD lanes (~0.08 us, csrc/cpu/stress_lanes.h) the two are within noise, the fused op no faster
-        (2.12-2.53 against 2.08-2.52 ms at 32^3, 12.5 against 11.4 ms at 48^3). Both give the same bits at the
-        baseline kernel level; :attr:`fuse_stress` = False turns the fused op off everywhere."""
+        a function of F, mu and lam alone): in 2D, in 3D without gradients, and in 3D with gradients where the fused
+        backward decomposes F once (:func:`fused_3d_backward_decomposes_once`: CPU kernels with SIMD lanes). Elsewhere
+        in 3D with gradients the two ops run: a fused backward one particle at a time evaluates the 3D closest
+        rotation (a Jacobi SVD) twice per particle, where the two ops' backward reads the saved stress (36 more bytes
+        per particle-step in float32). With the Jacobi SVD one particle at a time (~0.5 us) a 3,648-particle ball's
+        forward+backward took 12.0-12.9 ms a step fused against 9.2-10.1 ms. With it in SIMD lanes and the rotation
+        kept from the backward's stress pass for the VJP (session 14), the fused peer ball took 0.82-1.04x the two
+        ops' time (README, Speed: "The 3D rotation kept for its VJP") and keeps no stress. Both give the same bits at
+        the baseline kernel level; :attr:`fuse_stress` = False turns the fused op off everywhere."""
         return (self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups)
-                and (self.grid.dim == 2 or not torch.is_grad_enabled()))
+                and (self.grid.dim == 2 or not torch.is_grad_enabled()
+                     or fused_3d_backward_decomposes_once(body.mass.device)))
 
     # ------------------------------------------------------------------------------------------------ rollouts
 
