@@ -284,6 +284,22 @@ def order(request):
     return request.param
 
 
+def load_script(name: str, register: bool = True):
+    """scripts/<name>.py imported as a module named `name` (registered in sys.modules where `register`: dataclasses
+    and pickling look their module up there), for the tests of the project's scripts."""
+    import importlib.util
+    import os
+    import sys
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    if register:
+        sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def min_particles_for_threads() -> int:
     """kMinParticlesForThreads of csrc/cpu/parallel_cpu.h: CPU ops over fewer particles run on one thread, so a test
     of thread-count determinism needs more (or MPMTORCH_MIN_PARTICLES_FOR_THREADS=0 in a fresh process)."""

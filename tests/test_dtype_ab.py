@@ -1,25 +1,15 @@
 """scripts/dtype_ab.py: the in-process float64 / float32 A/B of the peer disk (README, Speed)."""
 
-import importlib.util
 import os
-import sys
 
 import pytest
 
-SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "scripts", "dtype_ab.py")
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("dtype_ab", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["dtype_ab"] = module
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_script
 
 
 @pytest.mark.parametrize("one_process", [False, True], ids=["worker-processes", "one-process"])
 def test_it_times_both_dtypes_in_alternated_rounds(one_process):
-    ab = load_script()
+    ab = load_script("dtype_ab")
     times, faults = ab.measure(grid=16, rounds=2, threads=1, steps=5, one_process=one_process)
     assert set(times) == set(faults) == {(d, m) for d in ("float32", "float64") for m in ("fwd", "fb")}
     for values in times.values():
@@ -29,7 +19,7 @@ def test_it_times_both_dtypes_in_alternated_rounds(one_process):
 
 
 def test_it_prints_the_ratio_over_all_rounds_and_over_the_fault_free_ones(capsys):
-    ab = load_script()
+    ab = load_script("dtype_ab")
     assert ab.main(["--grid", "16", "--rounds", "2", "--steps", "5"]) == 0
     out = capsys.readouterr().out
     assert out.count("float64 / float32") == 2 and out.count("page faults: float32") == 2, out
@@ -37,7 +27,7 @@ def test_it_prints_the_ratio_over_all_rounds_and_over_the_fault_free_ones(capsys
 
 
 def test_the_3d_ball_runs_in_its_workers(capsys):
-    ab = load_script()
+    ab = load_script("dtype_ab")
     assert ab.main(["--dim", "3", "--grid", "16", "--rounds", "1", "--steps", "2"]) == 0
     out = capsys.readouterr().out
     assert "16³, 1 thread(s), forward+backward: float64 / float32" in out, out
@@ -45,7 +35,7 @@ def test_the_3d_ball_runs_in_its_workers(capsys):
 
 def test_the_workers_are_separate_processes_and_end_with_the_measure():
     """Each dtype's rollouts run in a child process of its own (not this one), and no worker outlives measure()."""
-    ab = load_script()
+    ab = load_script("dtype_ab")
     started = []
     real_popen = ab.subprocess.Popen
 
@@ -64,13 +54,13 @@ def test_the_workers_are_separate_processes_and_end_with_the_measure():
 
 
 def test_a_worker_that_dies_is_reported_in_a_sentence():
-    ab = load_script()
+    ab = load_script("dtype_ab")
     with pytest.raises(RuntimeError, match="the float32 worker process ended early"):
         ab.measure(grid=16, rounds=1, threads=1, steps=-1)
 
 
 def test_bad_arguments_are_refused_with_a_sentence(capsys):
-    ab = load_script()
+    ab = load_script("dtype_ab")
     with pytest.raises(SystemExit) as exit_info:
         ab.main(["--grid", "4"])
     assert exit_info.value.code == 2

@@ -3,22 +3,15 @@
 A traced build is a separate compile (MPMTORCH_TRACE_REGIONS=1), so these tests feed the script trace files in the
 format the C++ writes (`kind thread begin_ns end_ns site`) with known timings, and check what it reports."""
 
-import importlib.util
 import os
 import subprocess
 import sys
 
 import pytest
 
+from conftest import load_script
+
 SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "scripts", "region_trace.py")
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("region_trace", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["region_trace"] = module  # its dataclass looks itself up there
-    spec.loader.exec_module(module)
-    return module
 
 
 def write_trace(path, stall_step=7, stall_us=5000):
@@ -43,7 +36,7 @@ def write_trace(path, stall_step=7, stall_us=5000):
 
 
 def test_the_summary_reports_the_steps_regions_and_stalls(tmp_path):
-    rt = load_script()
+    rt = load_script("region_trace")
     path = tmp_path / "trace.txt"
     write_trace(path)
     s = rt.summarize(rt.read_events(str(path)), kind=3, skip=0.0)

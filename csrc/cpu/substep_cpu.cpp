@@ -381,18 +381,17 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
         L grad_mu, grad_lam;
         const Mat<L, D> Fp = gather_mat<D>(F, particle);
         const L mup = L::gather(elastic->mu, particle), lamp = L::gather(elastic->lam, particle);
+        bool pulled_back = false;
         if constexpr (D == 3) {
           if (keep_rotations) {  // the stress pass kept this block's decomposition (the same blocks: p0 = b N)
             Mat<L, 3> R, V;
             L sigma[3];
             rotations.load(p0, R, V, sigma);
             fixed_corotated_stress_3d_vjp(Fp, mup, lamp, grad_tau, R, V, sigma, grad_F_stress, grad_mu, grad_lam);
-          } else {
-            fixed_corotated_stress_vjp(Fp, mup, lamp, grad_tau, grad_F_stress, grad_mu, grad_lam);
+            pulled_back = true;
           }
-        } else {
-          fixed_corotated_stress_vjp(Fp, mup, lamp, grad_tau, grad_F_stress, grad_mu, grad_lam);
         }
+        if (!pulled_back) fixed_corotated_stress_vjp(Fp, mup, lamp, grad_tau, grad_F_stress, grad_mu, grad_lam);
         for (int l = 0; l < valid; ++l) {
           const int64_t p = p0 + l;
           for (int e = 0; e < D * D; ++e) gF[p * D * D + e] += grad_F_stress.m[e / D][e % D].v[l];

@@ -88,18 +88,28 @@ def fused_3d_backward_decomposes_once(device: torch.device) -> bool:
     """Whether the fused op's 3D backward on `device` decomposes F once: its stress pass keeps each SIMD block's
     rotation for the stress VJP (csrc/cpu/stress_lanes.h, KeptRotations), which the CPU kernels with lanes do (every
     level but baseline, unless the build has MPMTORCH_IDENTICAL_LEVELS); the baseline level and CUDA decompose F
-    again in the VJP."""
+    again in the VJP. Asked once per step of a 3D rollout with gradients, so the CPU answer is kept once the kernels
+    are loaded (their level does not change after that)."""
+    global _cpu_decomposes_once
     if device.type != "cpu":
         return False
-    from ..ops import extension
+    if _cpu_decomposes_once is None:
+        from ..ops import extension
 
-    if extension.cpu_kernel_level() in (None, "baseline"):
-        return False
-    try:
-        from .. import _build_info
-    except ImportError:  # a build without its record
-        return False
-    return not getattr(_build_info, "IDENTICAL_LEVELS", False)
+        level = extension.cpu_kernel_level()
+        if level is None:  # not loaded (yet): no lanes to count on
+            return False
+        try:
+            from .. import _build_info
+        except ImportError:  # a build without its record
+            identical = True
+        else:
+            identical = bool(getattr(_build_info, "IDENTICAL_LEVELS", False))
+        _cpu_decomposes_once = level != "baseline" and not identical
+    return _cpu_decomposes_once
+
+
+_cpu_decomposes_once: Optional[bool] = None
 
 
 @dataclass
@@ -599,7 +609,7 @@ class Simulator(nn.Module):
         rotation (a Jacobi SVD) twice per particle, where the two ops' backward reads the saved stress (36 more bytes
         per particle-step in float32). With the Jacobi SVD one particle at a time (~0.5 us) a 3,648-particle ball's
         forward+backward took 12.0-12.9 ms a step fused against 9.2-10.1 ms. With it in SIMD lanes and the rotation
-        kept from the backward's stress pass for the VJP (session 14), the fused peer ball took 0.82-1.04x the two
+        kept from the backward's stress pass for the VJP (session 14), the fused peer ball took 0.82-1.06x the two
         ops' time (README, Speed: "The 3D rotation kept for its VJP") and keeps no stress. Both give the same bits at
         the baseline kernel level; :attr:`fuse_stress` = False turns the fused op off everywhere."""
         return (self.fuse_stress and self.backend == "compiled" and not (body.torch_groups or body.harden_groups)
