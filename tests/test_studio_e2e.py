@@ -59,7 +59,7 @@ def server(tmp_path_factory):
                 proc.kill()
                 raise RuntimeError(f"the studio did not start: {open(log.name).read()[-2000:]}")
             time.sleep(0.3)
-    yield {"url": url, "outputs": str(outputs), "proc": proc}
+    yield {"url": url, "outputs": str(outputs), "proc": proc, "log": log.name}
     proc.terminate()
     proc.wait(10)
     log.close()
@@ -92,6 +92,25 @@ def _open(browser, server, pages):
     page.goto(server["url"] + "/")
     page.get_by_test_id("preview").locator("img").wait_for(timeout=20000)
     return page, errors
+
+
+def _wait_frames(page, server, more: int, timeout_ms: int = 30000) -> None:
+    """Wait until the page's playground has drawn ``more`` frames beyond those it has now (``more`` counted from zero
+    when it has no playground script yet). A wait that runs out fails with what the page and the server said: a frame
+    loop that stopped, a page that reloaded (its count back at zero) or a server that died read differently."""
+    start = page.evaluate("window.mpmStudio ? mpmStudio.frames : 0")
+    try:
+        page.wait_for_function(f"() => window.mpmStudio && mpmStudio.frames > {start + more}", timeout=timeout_ms)
+    except sync_api.TimeoutError:
+        state = page.evaluate("""() => ({frames: window.mpmStudio ? mpmStudio.frames : null,
+            fps: window.mpmStudio ? mpmStudio.fps : null, visibility: document.visibilityState,
+            message: document.querySelector('[data-testid=pg-message]')?.innerText,
+            stats: document.querySelector('[data-testid=pg-stats]')?.innerText})""")
+        with open(server["log"], errors="replace") as f:
+            log = f.read()[-3000:]
+        raise AssertionError(f"the playground drew no {more} frames in {timeout_ms / 1000:.0f} s after frame {start}: "
+                             f"page {state}, server {'alive' if server['proc'].poll() is None else 'exited'}; the "
+                             f"server's log ends:\n{log}") from None
 
 
 def _input(page, test_id):
@@ -142,7 +161,7 @@ def test_morph_tab_loads_and_previews_in_mass_colors(browser, server, pages):
     assert page.get_by_test_id("command").inner_text().startswith("mpmtorch-morph output_root=")
     _shot(page, "morph_setup.png")
     page.get_by_role("tab", name="Playground").click()
-    page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 5", timeout=20000)
+    _wait_frames(page, server, 5, 20000)
     assert errors == [], errors
 
 
@@ -193,7 +212,7 @@ def test_optimization_from_the_page_writes_the_cli_run_directory(browser, server
 def test_playground_drag_pulls_the_bodies_toward_the_pointer(browser, server, pages):
     page, errors = _open(browser, server, pages)
     page.get_by_role("tab", name="Playground").click()
-    page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 10", timeout=20000)
+    _wait_frames(page, server, 10, 20000)
     box = page.get_by_test_id("playground").bounding_box()
     com0 = np.array(page.evaluate("mpmStudio.com"))
     target = np.array([0.2, 0.85])  # world units, y up
@@ -270,22 +289,21 @@ def test_two_tabs_do_not_interfere(browser, server, pages):
     assert "only-in-a" not in b.get_by_test_id("command").inner_text()
     for p in (a, b):
         p.get_by_role("tab", name="Playground").click()
-        p.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 3", timeout=20000)
+        _wait_frames(p, server, 3)
     # A body dropped in one tab's playground is not in the other's.
     na, nb = a.evaluate("mpmStudio.n"), b.evaluate("mpmStudio.n")
     a.get_by_test_id("pg-tool").get_by_text("drop").click()
     a.mouse.click(*_canvas_point(a, 0.5, 0.9))
     a.wait_for_function(f"() => mpmStudio.n > {na}", timeout=20000)
-    fb = b.evaluate("mpmStudio.frames")
-    b.wait_for_function(f"() => mpmStudio.frames > {fb + 3}", timeout=20000)
+    _wait_frames(b, server, 3)
     assert b.evaluate("mpmStudio.n") == nb
     # Pausing one tab stops its frames only: b draws on (however slowly the machine runs) while a draws none.
     a.get_by_test_id("pause").click()
     a.wait_for_function("() => document.querySelector('[data-testid=pause]').innerText.toLowerCase() === 'run'",
                         timeout=10000)
     a.wait_for_timeout(300)  # a frame already on its way when the pause arrived
-    fa, fb = a.evaluate("mpmStudio.frames"), b.evaluate("mpmStudio.frames")
-    b.wait_for_function(f"() => mpmStudio.frames > {fb + 10}", timeout=30000)
+    fa = a.evaluate("mpmStudio.frames")
+    _wait_frames(b, server, 10)
     assert a.evaluate("mpmStudio.frames") - fa <= 1
     assert errors_a == [] and errors_b == []
 
@@ -498,7 +516,7 @@ def _wait_for_message(page, text: str, timeout_ms: int = 20000):
 def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
     page, errors = _open(browser, server, pages)
     page.get_by_role("tab", name="Playground").click()
-    page.wait_for_function("() => window.mpmStudio && mpmStudio.frames > 5", timeout=20000)
+    _wait_frames(page, server, 5, 20000)
     n0 = page.evaluate("mpmStudio.n")
     page.get_by_test_id("pg-tool").get_by_text("draw").click()
     _pick(page, "pg-new-material", "snow")
@@ -530,8 +548,7 @@ def test_drawing_a_body_adds_particles_that_move(browser, server, pages):
     page.wait_for_function("() => document.querySelector('[data-testid=pg-message]').innerText.includes('refused')",
                            timeout=20000)
     assert "outside the box" in page.get_by_test_id("pg-message").inner_text()
-    f = page.evaluate("mpmStudio.frames")
-    page.wait_for_function(f"() => mpmStudio.frames > {f + 5}", timeout=20000)
+    _wait_frames(page, server, 5, 20000)
     assert page.evaluate("mpmStudio.n") == n2
     # Reset: the default scene again.
     page.get_by_test_id("reset").click()

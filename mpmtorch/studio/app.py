@@ -20,6 +20,7 @@ import asyncio
 import base64
 import os
 import time
+import traceback
 from typing import Optional
 
 from . import playground as pgmod
@@ -731,8 +732,11 @@ class PlaygroundPanel:
                 try:
                     with self.canvas:
                         self.draw()
-                except Exception:  # the client went away between frames
-                    break
+                except Exception:
+                    if not self.alive or self.canvas.client.is_deleted:  # the client went away between frames
+                        break
+                    # Anything else must not stop this tab's frames for good: say it in the server's log, go on.
+                    traceback.print_exc()
             elapsed = time.perf_counter() - t0
             await asyncio.sleep(max(0.002, period - elapsed) if self.visible else 0.1)
 
