@@ -124,3 +124,27 @@ def test_header_degenerate_inputs(driver):
     # A neo-Hookean particle with J <= 0 is reported (ok = 0), its stress and gradients zero.
     got = run(driver, 64, F[3:4], G[3:4], ones[:1], ones[:1], torch.ones(1, dtype=torch.int32))
     assert int(got["ok"][0]) == 0 and float(got["tau"].abs().max()) == 0.0 and float(got["grad_F"].abs().max()) == 0
+
+
+@pytest.mark.parametrize("bits,scales", [(64, (1e-150, 1e-20, 1e-6, 1e6, 1e20, 1e150)),
+                                         (32, (1e-15, 1e-6, 1e-3, 1e3, 1e6, 1e15))])
+def test_header_rotation_is_the_same_at_any_scale_of_f(driver, bits, scales):
+    """R(s F) = R(F) for s > 0: the Jacobi sweeps work on F^T F scaled to entries of at most 1, so tiny and huge F
+    (F^T F near the ends of the floating-point range, where the rotation's squares would underflow or overflow)
+    get the rotation of F."""
+    F = cases()
+    F = F[torch.linalg.svdvals(F)[:, 2] > 1e-3 * torch.linalg.svdvals(F)[:, 0]]  # well-conditioned: R well defined
+    n = F.shape[0]
+    G = torch.randn(n, 3, 3, generator=torch.Generator().manual_seed(2), dtype=F64)
+    ones, fc = torch.ones(n, dtype=F64), torch.zeros(n, dtype=torch.int32)
+    if bits == 32:
+        F = F.float().double()
+    U, _, V = rot.signed_svd_3d(F)
+    R = U @ V.transpose(1, 2)
+    for s in scales:
+        Fs = F * s
+        if bits == 32:
+            Fs = Fs.float().double()
+        got = run(driver, bits, Fs, G, ones, ones, fc)
+        assert torch.isfinite(got["R"]).all(), f"scale {s:g}: R not finite"
+        assert rel(got["R"], R) < TOL[bits] * 10, f"scale {s:g}: R differs by {rel(got['R'], R):.2e}"

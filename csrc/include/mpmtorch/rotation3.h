@@ -108,7 +108,18 @@ MPM_HOST_DEVICE Mat<T, 3> skew_3d(const Vec<T, 3>& w) {
 template <typename T>
 MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<T, 3>& V) {
   using S = typename ScalarOf<T>::type;
-  Mat<T, 3> A = A_in;
+  // A scaled by its largest diagonal entry (of a positive semi-definite A, its largest entry): the eigenvectors
+  // are those of A_in, the eigenvalues scaled back at the end. Where that entry is 0, subnormal, inf or NaN, A_in
+  // is taken as it is (the sweeps then find it converged or leave it, as before).
+  const T amax = mpm_select(A_in.m[0][0] < A_in.m[1][1], A_in.m[1][1], A_in.m[0][0]);
+  const T top = mpm_select(amax < A_in.m[2][2], A_in.m[2][2], amax);
+  const auto scalable = (top >= S(sizeof(S) == 4 ? 1.1754944e-38 : 2.2250738585072014e-308)) &
+                        (top <= S(sizeof(S) == 4 ? 3.4028235e38 : 1.7976931348623157e308));
+  const T scale = mpm_select(scalable, top, T(1));
+  const T inv_scale = T(1) / scale;
+  Mat<T, 3> A;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) A.m[i][j] = A_in.m[i][j] * inv_scale;
   V = Mat<T, 3>::identity();
   const S eps = rot3_machine_eps<T>();
   for (int sweep = 0; sweep < kJacobiMaxSweeps; ++sweep) {
@@ -118,19 +129,27 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
     // end for it exactly where the loop would have stopped for it alone.
     const auto unconverged = off > eps * eps * diag;
     if (!mpm_any(unconverged)) break;
+    MPM_UNROLL  // p and q constants: A and V stay in registers
     for (int k = 0; k < 3; ++k) {
       const int p = k == 2 ? 1 : 0;
       const int q = k == 0 ? 1 : 2;
       const T apq = A.m[p][q];
-      const auto rotate = unconverged & (apq != T(0));
-      // Numerical Recipes' rotation: t = tan(phi) is the smaller root of t^2 + 2 theta t - 1 = 0.
-      const T theta = (A.m[q][q] - A.m[p][p]) / (T(2) * apq);
-      const T at = mpm_abs(theta);
-      const auto moderate = at <= S(1) / eps;
-      T t = mpm_select(moderate, T(1) / (at + mpm_sqrt(at * at + T(1))), S(0.5) / theta);
-      t = mpm_select(moderate & (theta < T(0)), -t, t);
-      const T c = T(1) / mpm_sqrt(t * t + T(1));
-      const T s = t * c;
+      // The rotation that zeroes apq: t = tan(phi) is the smaller root of t^2 + 2 theta t - 1 = 0, theta =
+      // d / (2 apq), d = aqq - app (Numerical Recipes). Written without theta: with h = sqrt(d^2 + 4 apq^2) and
+      // u = |d| + h, t = sgn(d) 2 apq / u (sgn(0) = 1), and 1 + t^2 = 2 h / u, so with w = 1 / sqrt(2 h u),
+      // c = u w and s = sgn(d) 2 apq w: one division and two square roots where theta, t and c took three and
+      // two. The chain from apq to c and s is what a sweep waits on (each rotation reads the last one's A), and
+      // a division is the longest link in it. A was scaled to entries of at most 1, so d^2 + 4 apq^2 <= 5 does
+      // not overflow; where it underflows to 0 (apq and d below about 1e-19 of the largest entry in float32) the
+      // pair is left as it is, as negligible.
+      const T d = A.m[q][q] - A.m[p][p];
+      const T two_apq = T(2) * apq;
+      const T h = mpm_sqrt(d * d + two_apq * two_apq);
+      const auto rotate = unconverged & (apq != T(0)) & (h > T(0));
+      const T u = mpm_abs(d) + h;
+      const T w = T(1) / mpm_sqrt(T(2) * h * u);
+      const T c = u * w;
+      const T s = mpm_select(d < T(0), -two_apq, two_apq) * w;
       // A <- J^T A J and V <- V J for the plane rotation J (identity but J_pp = J_qq = c, J_pq = s, J_qp = -s),
       // written out: only rows and columns p and q change. Each entry is the sum the full 3x3 products formed, in
       // the same order (p < q), without their terms times 0 and 1, which added nothing: the same values for a
@@ -155,7 +174,7 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
       }
     }
   }
-  for (int i = 0; i < 3; ++i) lambda[i] = A.m[i][i];
+  for (int i = 0; i < 3; ++i) lambda[i] = A.m[i][i] * scale;
 }
 
 // Rotation-signed SVD F = U diag(sigma) V^T with det U = det V = +1, sigma_1 >= sigma_2 >= |sigma_3|,
