@@ -91,6 +91,7 @@ def _open(browser, server, pages):
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(server["url"] + "/")
     page.get_by_test_id("preview").locator("img").wait_for(timeout=20000)
+    page.evaluate("window.mpmTestLoaded = true")  # gone if the page reloads (_wait_frames says so)
     return page, errors
 
 
@@ -102,7 +103,8 @@ def _wait_frames(page, server, more: int, timeout_ms: int = 30000) -> None:
     try:
         page.wait_for_function(f"() => window.mpmStudio && mpmStudio.frames > {start + more}", timeout=timeout_ms)
     except sync_api.TimeoutError:
-        state = page.evaluate("""() => ({frames: window.mpmStudio ? mpmStudio.frames : null,
+        state = page.evaluate("""() => ({reloaded: !window.mpmTestLoaded,
+            frames: window.mpmStudio ? mpmStudio.frames : null,
             fps: window.mpmStudio ? mpmStudio.fps : null, visibility: document.visibilityState,
             message: document.querySelector('[data-testid=pg-message]')?.innerText,
             stats: document.querySelector('[data-testid=pg-stats]')?.innerText})""")

@@ -32,6 +32,13 @@ LIVE_REPLAY_S = 3.0
 # The playground's frame loop aims at this rate and sleeps off any time left in a frame.
 TARGET_FPS = 45
 CANVAS_PX = 512
+# How long the server keeps a tab whose connection dropped (NiceGUI's default is 3 s). NiceGUI derives the socket's
+# heartbeat from it (a ping every 0.8x this, at least 4 s, answered within 0.4x, at least 2 s): at 3 s a tab whose
+# answer comes 2 s late on a busy machine (a 2-core box also running a morph or a test suite) drops its connection
+# and, not back within 3 s, returns as a reloaded page, its playground and form lost. (A CI run once saw a tab's
+# frames stop for 20 s; this is the likeliest cause found, not one reproduced.) A closed tab's playground runs this
+# long after the tab closes.
+RECONNECT_TIMEOUT_S = 15.0
 
 
 def _register_routes(app, outputs: str, upload_dir: str) -> None:
@@ -714,9 +721,12 @@ class PlaygroundPanel:
 
     async def loop(self):
         period = 1.0 / TARGET_FPS
+        client = self.canvas.client
         while self.alive:
             t0 = time.perf_counter()
-            if self.visible and not self.paused:
+            # A tab whose connection dropped (closed, or waiting to reconnect) computes no frames until it is back.
+            running = self.visible and client.has_socket_connection
+            if running and not self.paused:
                 try:
                     await asyncio.to_thread(self.pg.advance)
                 except Exception as exc:  # never let the loop die: say so on the page and pause until a reset
@@ -738,7 +748,7 @@ class PlaygroundPanel:
                     # Anything else must not stop this tab's frames for good: say it in the server's log, go on.
                     traceback.print_exc()
             elapsed = time.perf_counter() - t0
-            await asyncio.sleep(max(0.002, period - elapsed) if self.visible else 0.1)
+            await asyncio.sleep(max(0.002, period - elapsed) if running else 0.1)
 
 
 def main(argv=None) -> None:
@@ -756,7 +766,8 @@ def main(argv=None) -> None:
     build_app(args.outputs, args.uploads)
     print(f"mpmtorch-studio: http://{args.host}:{args.port}  (outputs in {os.path.abspath(args.outputs)})",
           flush=True)
-    ui.run(host=args.host, port=args.port, title="mpmtorch studio", reload=False, show=False, show_welcome_message=False)
+    ui.run(host=args.host, port=args.port, title="mpmtorch studio", reload=False, show=False, show_welcome_message=False,
+           reconnect_timeout=RECONNECT_TIMEOUT_S)
 
 
 if __name__ in {"__main__", "__mp_main__"}:
