@@ -604,3 +604,43 @@ def test_uploaded_files_are_served_only_from_the_upload_folder(server):
             assert b"secret" not in body and b"root:" not in body, path
         except urllib.error.HTTPError as e:
             assert e.code == 404, (path, e.code)
+
+
+def _server_steps(page) -> int:
+    """The playground's step count as the server last reported it on the page (the stats line, every 0.5 s)."""
+    import re
+
+    return int(re.search(r"step (\d+),", page.get_by_test_id("pg-stats").inner_text()).group(1))
+
+
+def test_a_tab_that_loses_its_connection_for_seconds_keeps_its_playground(browser, server, pages):
+    """Offline 6 s (the browser's network cut: its websocket drops and cannot reconnect) and back: the tab is not
+    reloaded, the body dropped before is still there, frames go on; while it was away the server computed no frames.
+    (NiceGUI's default 3 s reconnect timeout would have deleted the tab's client: a reloaded page.)"""
+    page, errors = _open(browser, server, pages)
+    page.get_by_role("tab", name="Playground").click()
+    _wait_frames(page, server, 3)
+    n0 = page.evaluate("mpmStudio.n")
+    page.get_by_test_id("pg-tool").get_by_text("drop").click()
+    page.mouse.click(*_canvas_point(page, 0.5, 0.9))
+    page.wait_for_function(f"() => mpmStudio.n > {n0}", timeout=20000)
+    n1 = page.evaluate("mpmStudio.n")
+    # The server's rate of steps while connected, on this machine now.
+    s0, t0 = _server_steps(page), time.time()
+    page.wait_for_timeout(2000)
+    s1, t1 = _server_steps(page), time.time()
+    rate = (s1 - s0) / (t1 - t0)
+    assert rate > 0, "the playground made no steps while connected"
+    page.context.set_offline(True)
+    page.wait_for_timeout(6000)
+    page.context.set_offline(False)
+    page.wait_for_function("() => window.mpmTestLoaded === true", timeout=5000)
+    _wait_frames(page, server, 3)
+    assert page.evaluate("mpmStudio.n") == n1, "the dropped body is gone: the page came back as a new one"
+    page.wait_for_timeout(1000)  # a stats line sent after the reconnect
+    gone = time.time() - t1
+    steps = _server_steps(page) - s1
+    # Connected again for about 1-3 s of the `gone` seconds; had the loop run while offline, it would have made
+    # about rate * gone steps.
+    assert steps < 0.7 * rate * gone, (steps, rate, gone)
+    assert all("ERR_INTERNET_DISCONNECTED" in e for e in errors), errors
