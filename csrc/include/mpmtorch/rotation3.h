@@ -138,9 +138,8 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
       // d / (2 apq), d = aqq - app (Numerical Recipes). Written without theta: with h = sqrt(d^2 + 4 apq^2) and
       // u = |d| + h, t = sgn(d) 2 apq / u (sgn(0) = 1), and 1 + t^2 = 2 h / u, so with w = 1 / sqrt(2 h u),
       // c = u w and s = sgn(d) 2 apq w: one division and two square roots where theta, t and c took three and
-      // two (the float32 / float64 stress op 0.81x / 0.78x the time: the sweeps look bound by the divider, which
-      // square roots and divisions share; README Speed). A was scaled to entries of at most 1, so d^2 + 4 apq^2
-      // <= 5 does not overflow; where it underflows to 0 (apq and d below about 1e-19 of the largest entry in float32) the
+      // two, and none of the selects for huge theta (the float32 / float64 stress op 0.81x / 0.78x the time, README
+      // Speed). A was scaled to entries of at most 1, so d^2 + 4 apq^2 <= 5 does not overflow; where it underflows to 0 (apq and d below about 1e-19 of the largest entry in float32) the
       // pair is left as it is, as negligible.
       const T d = A.m[q][q] - A.m[p][p];
       const T two_apq = T(2) * apq;
