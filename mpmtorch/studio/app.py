@@ -36,8 +36,8 @@ CANVAS_PX = 512
 # heartbeat from it (a ping every 0.8x this, at least 4 s, answered within 0.4x, at least 2 s): at 3 s a tab whose
 # answer comes 2 s late on a busy machine (a 2-core box also running a morph or a test suite) drops its connection
 # and, not back within 3 s, returns as a reloaded page, its playground and form lost. (A CI run once saw a tab's
-# frames stop for 20 s; this is the likeliest cause found, not one reproduced.) A closed tab's playground runs this
-# long after the tab closes.
+# frames stop for 20 s; this is the likeliest cause found, not one reproduced.) A closed tab's playground is kept
+# this long, computing nothing (PlaygroundPanel.loop).
 RECONNECT_TIMEOUT_S = 15.0
 
 
@@ -766,8 +766,8 @@ def main(argv=None) -> None:
     build_app(args.outputs, args.uploads)
     print(f"mpmtorch-studio: http://{args.host}:{args.port}  (outputs in {os.path.abspath(args.outputs)})",
           flush=True)
-    ui.run(host=args.host, port=args.port, title="mpmtorch studio", reload=False, show=False, show_welcome_message=False,
-           reconnect_timeout=RECONNECT_TIMEOUT_S)
+    ui.run(host=args.host, port=args.port, title="mpmtorch studio", reload=False, show=False,
+           show_welcome_message=False, reconnect_timeout=RECONNECT_TIMEOUT_S)
 
 
 if __name__ in {"__main__", "__mp_main__"}:

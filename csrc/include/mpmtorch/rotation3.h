@@ -129,7 +129,7 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
     // end for it exactly where the loop would have stopped for it alone.
     const auto unconverged = off > eps * eps * diag;
     if (!mpm_any(unconverged)) break;
-    MPM_UNROLL  // p and q constants: A and V stay in registers
+    MPM_UNROLL  // p and q compile-time constants, so A and V can live in registers
     for (int k = 0; k < 3; ++k) {
       const int p = k == 2 ? 1 : 0;
       const int q = k == 0 ? 1 : 2;
@@ -139,8 +139,8 @@ MPM_HOST_DEVICE void symmetric_eigen_3d(const Mat<T, 3>& A_in, T lambda[3], Mat<
       // u = |d| + h, t = sgn(d) 2 apq / u (sgn(0) = 1), and 1 + t^2 = 2 h / u, so with w = 1 / sqrt(2 h u),
       // c = u w and s = sgn(d) 2 apq w: one division and two square roots where theta, t and c took three and
       // two, and none of the selects for huge theta (the float32 / float64 stress op 0.81x / 0.78x the time, README
-      // Speed). A was scaled to entries of at most 1, so d^2 + 4 apq^2 <= 5 does not overflow; where it underflows to 0 (apq and d below about 1e-19 of the largest entry in float32) the
-      // pair is left as it is, as negligible.
+      // Speed). A was scaled to entries of at most 1, so d^2 + 4 apq^2 <= 5 does not overflow; where it underflows
+      // to 0 (apq and d below about 1e-19 of the largest entry in float32) the pair is left as it is, as negligible.
       const T d = A.m[q][q] - A.m[p][p];
       const T two_apq = T(2) * apq;
       const T h = mpm_sqrt(d * d + two_apq * two_apq);
