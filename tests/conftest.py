@@ -404,3 +404,13 @@ def check_elastic_op_against_twin(op, twin, tensors: dict, tail: tuple) -> None:
     g_r = torch.autograd.grad(out_r, leaves, cot)
     for name, a, b in zip(ELASTIC_GRAD_NAMES, g_c, g_r):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+
+
+def assert_script_refuses(main, argv: list, capsys, sentence: str) -> None:
+    """A script's main(argv) exits with argparse's usage error (code 2) and says `sentence` on stderr."""
+    import pytest
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert sentence in capsys.readouterr().err

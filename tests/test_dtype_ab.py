@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from conftest import load_script
+from conftest import assert_script_refuses, load_script
 
 
 @pytest.mark.parametrize("one_process", [False, True], ids=["worker-processes", "one-process"])
@@ -61,7 +61,4 @@ def test_a_worker_that_dies_is_reported_in_a_sentence():
 
 def test_bad_arguments_are_refused_with_a_sentence(capsys):
     ab = load_script("dtype_ab")
-    with pytest.raises(SystemExit) as exit_info:
-        ab.main(["--grid", "4"])
-    assert exit_info.value.code == 2
-    assert "--grid must be >= 16" in capsys.readouterr().err
+    assert_script_refuses(ab.main, ["--grid", "4"], capsys, "--grid must be >= 16")

@@ -1,8 +1,6 @@
 """scripts/fused_stress_ab.py: the in-process A/B of the fused 3D step against the two ops (README, Speed)."""
 
-import pytest
-
-from conftest import load_script
+from conftest import assert_script_refuses, load_script
 
 
 def test_it_times_both_paths_in_alternated_rounds_and_prints_their_ratio(capsys):
@@ -15,7 +13,4 @@ def test_it_times_both_paths_in_alternated_rounds_and_prints_their_ratio(capsys)
 
 def test_bad_arguments_are_refused_with_a_sentence(capsys):
     ab = load_script("fused_stress_ab")
-    with pytest.raises(SystemExit) as exit_info:
-        ab.main(["--rounds", "0"])
-    assert exit_info.value.code == 2
-    assert "--rounds, --threads and --steps >= 1" in capsys.readouterr().err
+    assert_script_refuses(ab.main, ["--rounds", "0"], capsys, "--rounds, --threads and --steps >= 1")

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from conftest import load_script
+from conftest import assert_script_refuses, load_script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -21,13 +21,8 @@ def test_the_same_tree_twice_gives_both_figures_and_their_ratios(capsys):
 
 def test_a_folder_that_is_not_a_tree_and_bad_counts_are_refused_with_a_sentence(tmp_path, capsys):
     ab = load_script("tree_ab")
-    with pytest.raises(SystemExit) as exit_info:
-        ab.main([str(tmp_path), ROOT])
-    assert exit_info.value.code == 2
-    assert "is not a source tree of mpmtorch" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        ab.main([ROOT, ROOT, "--rounds", "0"])
-    assert "--rounds and --steps must be >= 1" in capsys.readouterr().err
+    assert_script_refuses(ab.main, [str(tmp_path), ROOT], capsys, "is not a source tree of mpmtorch")
+    assert_script_refuses(ab.main, [ROOT, ROOT, "--rounds", "0"], capsys, "--rounds and --steps must be >= 1")
 
 
 def test_a_tree_whose_package_does_not_import_is_reported(tmp_path):

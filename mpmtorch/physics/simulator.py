@@ -84,6 +84,11 @@ def _det(F: torch.Tensor) -> torch.Tensor:
         return F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
     return torch.linalg.det(F)
 
+
+# fused_3d_backward_decomposes_once's answer for CPU tensors, once the kernels are loaded.
+_cpu_decomposes_once: Optional[bool] = None
+
+
 def fused_3d_backward_decomposes_once(device: torch.device) -> bool:
     """Whether the fused op's 3D backward on `device` decomposes F once: its stress pass keeps each SIMD block's
     rotation for the stress VJP (csrc/cpu/stress_lanes.h, KeptRotations), which the CPU kernels with lanes do (every
@@ -107,9 +112,6 @@ def fused_3d_backward_decomposes_once(device: torch.device) -> bool:
             identical = bool(getattr(_build_info, "IDENTICAL_LEVELS", False))
         _cpu_decomposes_once = level != "baseline" and not identical
     return _cpu_decomposes_once
-
-
-_cpu_decomposes_once: Optional[bool] = None
 
 
 @dataclass
