@@ -1,8 +1,10 @@
 """csrc/include/mpmtorch/rotation3.h, compiled standalone by the system C++ compiler (tests/cpp/test_rotation3.cpp)
 and compared with its torch twin mpmtorch.ops.rotation: R, the VJP of R, the 3D Kirchhoff stress and its VJP.
 
-The header's SVD (Jacobi on F^T F + Gram-Schmidt) and the twin's (LAPACK) are computed independently, so agreement
-checks the header's forward; the twin's backward is checked by gradcheck in test_rotation.py.
+The header's R (Newton's polar iteration where it converges, else its SVD: Jacobi on F^T F + Gram-Schmidt) and the
+twin's (LAPACK) are computed independently, so agreement checks the header's forward; the twin's backward is checked
+by gradcheck in test_rotation.py. The driver also prints each of the header's two paths on its own, so they are
+compared with each other.
 """
 
 from __future__ import annotations
@@ -45,10 +47,12 @@ def run(driver, dtype_bits: int, F: torch.Tensor, G: torch.Tensor, mu: torch.Ten
     done = subprocess.run([str(driver)], input="\n".join(lines) + "\n", capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     out = torch.tensor([[float(v) for v in line.split()] for line in done.stdout.strip().splitlines()], dtype=F64)
-    assert out.shape == (F.shape[0], 39)
+    assert out.shape == (F.shape[0], 76)
     return {"R": out[:, 0:9].reshape(-1, 3, 3), "grad_F_rotation": out[:, 9:18].reshape(-1, 3, 3),
             "tau": out[:, 18:27].reshape(-1, 3, 3), "grad_F": out[:, 27:36].reshape(-1, 3, 3),
-            "grad_mu": out[:, 36], "grad_lam": out[:, 37], "ok": out[:, 38]}
+            "grad_mu": out[:, 36], "grad_lam": out[:, 37], "ok": out[:, 38], "newton": out[:, 39] == 1,
+            "R_newton": out[:, 40:49].reshape(-1, 3, 3), "K_inv_newton": out[:, 49:58].reshape(-1, 3, 3),
+            "R_svd": out[:, 58:67].reshape(-1, 3, 3), "K_inv_svd": out[:, 67:76].reshape(-1, 3, 3)}
 
 
 def cases() -> torch.Tensor:
@@ -148,3 +152,47 @@ def test_header_rotation_is_the_same_at_any_scale_of_f(driver, bits, scales):
         got = run(driver, bits, Fs, G, ones, ones, fc)
         assert torch.isfinite(got["R"]).all(), f"scale {s:g}: R not finite"
         assert rel(got["R"], R) < TOL[bits] * 10, f"scale {s:g}: R differs by {rel(got['R'], R):.2e}"
+
+
+@pytest.mark.parametrize("bits", [64, 32])
+def test_header_newton_and_svd_paths_agree_and_each_takes_its_cases(driver, bits):
+    """closest_rotation_3d takes Newton's iteration where it converges (det F > 0, singular values within about
+    0.07..13) and the SVD elsewhere. Where Newton converges the two paths are independent computations
+    of the same R and K^+ = (tr(S) I - S)^+: they agree with each other and with the twin to rounding, R orthogonal to
+    rounding. Inverted, rank-deficient and badly conditioned F take the SVD."""
+    from test_rotation import random_F, with_singular_values  # noqa: E402  (same folder)
+
+    newton_cases = torch.cat([random_F(24, 60, scale=0.1), torch.eye(3, dtype=F64)[None],
+                              with_singular_values((1.2, 1.0, 0.85), 4, 61),
+                              with_singular_values((4.0, 1.0, 0.5), 4, 62),
+                              with_singular_values((1.0, 1.0 + 1e-9, 2.0), 2, 63)])
+    svd_cases = torch.cat([random_F(8, 64, scale=0.3, sign=-1), with_singular_values((1e3, 1.0, 1e-2), 2, 65),
+                           with_singular_values((1.0, 1.0, 1e-6), 2, 66), torch.zeros(1, 3, 3, dtype=F64),
+                           torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64))[None]])
+    F = torch.cat([newton_cases, svd_cases])
+    if bits == 32:
+        F = F.float().double()
+    n, k = F.shape[0], newton_cases.shape[0]
+    G = torch.randn(n, 3, 3, generator=torch.Generator().manual_seed(3), dtype=F64)
+    got = run(driver, bits, F, G, torch.ones(n, dtype=F64), torch.ones(n, dtype=F64), torch.zeros(n, dtype=torch.int32))
+    missed = (~got["newton"][:k]).nonzero().flatten().tolist()
+    claimed = (got["newton"][k:]).nonzero().flatten().tolist()
+    assert not missed, f"Newton's iteration did not converge for cases {missed}"
+    assert not claimed, f"Newton's iteration claimed SVD cases {claimed}"
+    # closest_rotation_3d returns each lane's path: Newton's R where it converged, the SVD's elsewhere.
+    assert torch.equal(got["R"][:k], got["R_newton"][:k]) and torch.equal(got["R"][k:], got["R_svd"][k:])
+    ulp = 2.0 ** -52 if bits == 64 else 2.0 ** -23
+    Fn = F[:k]
+    U, sigma, V = rot.signed_svd_3d(Fn)
+    R_twin = U @ V.transpose(1, 2)
+    pair = (sigma[:, [1, 0, 0]] + sigma[:, [2, 2, 1]])  # sigma_j + sigma_k, the eigenvalues of K
+    K_inv_twin = V @ torch.diag_embed(1.0 / pair) @ V.transpose(1, 2)
+    eye = torch.eye(3, dtype=F64).expand(k, 3, 3)
+    R_n = got["R_newton"][:k]
+    assert float((R_n.transpose(1, 2) @ R_n - eye).abs().max()) < 8 * ulp
+    for name, a, b, tol in (("R newton / svd", R_n, got["R_svd"][:k], 24 * ulp),
+                            ("R newton / twin", R_n, R_twin, 24 * ulp),
+                            ("K^+ newton / svd", got["K_inv_newton"][:k], got["K_inv_svd"][:k], 48 * ulp),
+                            ("K^+ newton / twin", got["K_inv_newton"][:k], K_inv_twin, 48 * ulp)):
+        err = rel(a, b)
+        assert err < tol, f"{name}: {err / ulp:.1f} ulps apart"

@@ -32,32 +32,32 @@ bool stress_lanes_fit(int64_t n) {
   return n * D * D < INT32_MAX;
 }
 
-// A 3D block's polar decomposition as its stress evaluated it (closest_rotation_3d's R, V and sigma), kept for the
-// stress VJP of the same block, which then does not decompose F again: the cyclic Jacobi sweeps and the refinement
-// are most of a 3D fixed-corotated stress, and float64 takes more sweeps to converge than float32. Kept
+// A 3D block's rotation as its stress evaluated it (closest_rotation_3d's R and K^+), kept for the stress VJP of the
+// same block, which then does not decompose F again: the decomposition is most of a 3D fixed-corotated stress. Kept
 // value-major, `values[e * stride + p]` for the kValues values e of particle p (stride: the particle count rounded up
 // to whole blocks), so a block's lanes are one load per value; a part-filled block stores its unused lanes too (the
-// last particle repeated), and every lane the VJP loads is written.
+// last particle repeated), and every lane the VJP loads is written. K^+ is symmetric: its upper triangle is kept.
 template <typename T>
 struct KeptRotations {
-  static constexpr int kValues = 9 + 9 + 3;  // R, V, sigma
+  static constexpr int kValues = 9 + 6;  // R, the upper triangle of K^+
   T* values = nullptr;
   int64_t stride = 0;
 
-  void store(int64_t p0, const Mat<Lanes<T>, 3>& R, const Mat<Lanes<T>, 3>& V, const Lanes<T> (&sigma)[3]) const {
-    for (int e = 0; e < 9; ++e) {
-      R.m[e / 3][e % 3].store(values + e * stride + p0);
-      V.m[e / 3][e % 3].store(values + (9 + e) * stride + p0);
-    }
-    for (int i = 0; i < 3; ++i) sigma[i].store(values + (18 + i) * stride + p0);
+  void store(int64_t p0, const Mat<Lanes<T>, 3>& R, const Mat<Lanes<T>, 3>& K_inv) const {
+    for (int e = 0; e < 9; ++e) R.m[e / 3][e % 3].store(values + e * stride + p0);
+    int e = 9;
+    for (int i = 0; i < 3; ++i)
+      for (int j = i; j < 3; ++j) K_inv.m[i][j].store(values + (e++) * stride + p0);
   }
-  void load(int64_t p0, Mat<Lanes<T>, 3>& R, Mat<Lanes<T>, 3>& V, Lanes<T> (&sigma)[3]) const {
+  void load(int64_t p0, Mat<Lanes<T>, 3>& R, Mat<Lanes<T>, 3>& K_inv) const {
     using Regs = LaneRegs<T>;
-    for (int e = 0; e < 9; ++e) {
-      R.m[e / 3][e % 3] = Lanes<T>(Regs::load(values + e * stride + p0));
-      V.m[e / 3][e % 3] = Lanes<T>(Regs::load(values + (9 + e) * stride + p0));
-    }
-    for (int i = 0; i < 3; ++i) sigma[i] = Lanes<T>(Regs::load(values + (18 + i) * stride + p0));
+    for (int e = 0; e < 9; ++e) R.m[e / 3][e % 3] = Lanes<T>(Regs::load(values + e * stride + p0));
+    int e = 9;
+    for (int i = 0; i < 3; ++i)
+      for (int j = i; j < 3; ++j) {
+        K_inv.m[i][j] = Lanes<T>(Regs::load(values + (e++) * stride + p0));
+        K_inv.m[j][i] = K_inv.m[i][j];
+      }
   }
   // Values a buffer of n particles needs.
   static int64_t size(int64_t n) { return kValues * padded(n); }
@@ -66,7 +66,7 @@ struct KeptRotations {
 
 // tau of particles p0 .. p0 + count - 1 (1 <= count <= the lane count), all fixed-corotated. A part-filled block
 // repeats its last particle in the unused lanes and stores nothing from them to tau. In 3D, `kept` (where given)
-// receives the block's polar decomposition.
+// receives the block's rotation.
 template <typename T, int D>
 void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t p0, int count, T* tau,
                                   const KeptRotations<T>* kept = nullptr) {
@@ -76,10 +76,9 @@ void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t
   const L mup = L::gather(mu, particle), lamp = L::gather(lam, particle);
   Mat<L, D> t;
   if constexpr (D == 3) {
-    Mat<L, 3> R, V;
-    L sigma[3];
-    t = fixed_corotated_stress_3d(Fp, mup, lamp, R, V, sigma);
-    if (kept != nullptr) kept->store(p0, R, V, sigma);
+    Mat<L, 3> R, K_inv;
+    t = fixed_corotated_stress_3d(Fp, mup, lamp, R, K_inv);
+    if (kept != nullptr) kept->store(p0, R, K_inv);
   } else {
     t = fixed_corotated_stress(Fp, mup, lamp);
   }

@@ -384,10 +384,9 @@ Status substep_backward_impl(const ParticleInputs<T, D>& s, const T* F, const El
         bool pulled_back = false;
         if constexpr (D == 3) {
           if (keep_rotations) {  // the stress pass kept this block's decomposition (the same blocks: p0 = b N)
-            Mat<L, 3> R, V;
-            L sigma[3];
-            rotations.load(p0, R, V, sigma);
-            fixed_corotated_stress_3d_vjp(Fp, mup, lamp, grad_tau, R, V, sigma, grad_F_stress, grad_mu, grad_lam);
+            Mat<L, 3> R, K_inv;
+            rotations.load(p0, R, K_inv);
+            fixed_corotated_stress_3d_vjp(Fp, mup, lamp, grad_tau, R, K_inv, grad_F_stress, grad_mu, grad_lam);
             pulled_back = true;
           }
         }

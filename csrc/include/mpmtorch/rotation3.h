@@ -1,15 +1,22 @@
 // 3D closest rotation (polar decomposition F = R S with det R = +1), its VJP, and the 3D Kirchhoff stress
 // tau = P F^T of the built-in materials beside its VJP. Device math only: no torch headers.
 //
-// Polar decomposition through a rotation-signed SVD F = U Sigma V^T (det U = det V = +1):
-//   1. cyclic Jacobi on the symmetric F^T F gives V and sigma_i^2, sorted descending, det V forced to +1;
-//   2. B = F V is orthogonalized by Gram-Schmidt, u3 = u1 x u2 (so det U = +1) and sigma_i = u_i . (F v_i).
-// Then R = U V^T and S = R^T F = V diag(sigma) V^T. sigma_1 >= sigma_2 >= |sigma_3| >= 0 except the sign of sigma_3,
+// Two ways to R, taken per particle (lane):
+//   - Newton's polar iteration X <- (X + X^-T) / 2 from X = F (closest_rotation_by_newton_3d), where det F > 0 and it
+//     converges within kPolarNewtonMaxSteps (singular values within about 0.07..13): one division a step, no
+//     square root; K^-1 (below) from K's cofactors. Every particle of the peer scenes (sigma 0.87-1.17) takes it.
+//   - Otherwise a rotation-signed SVD F = U Sigma V^T (det U = det V = +1) (closest_rotation_by_svd_3d):
+//     1. cyclic Jacobi on the symmetric F^T F gives V and sigma_i^2, sorted descending, det V forced to +1;
+//     2. B = F V is orthogonalized by Gram-Schmidt, u3 = u1 x u2 (so det U = +1) and sigma_i = u_i . (F v_i);
+//     R = U V^T is then refined by Newton steps on skew(R^T F) = 0.
+// S = R^T F = V diag(sigma) V^T. sigma_1 >= sigma_2 >= |sigma_3| >= 0 except the sign of sigma_3,
 // which is the sign of det F: an inverted F (det F < 0) gets its smallest singular value negated (Irving et al. 2004,
 // Stomakhin et al. 2012), so R stays a rotation. For det F < 0, R is the rotation closest to F in the Frobenius norm
 // and S is symmetric but indefinite (one negative eigenvalue); R is not the orthogonal polar factor of F (that one has
-// det -1). Rank-deficient F: a missing u2 is any unit vector orthogonal to u1, F = 0 gives R = I.
-// Accuracy: F^T F squares the condition number, so R loses about kappa(F)^2 ulps in directions of tiny sigma.
+// det -1, and is what Newton's iteration would find, so those F take the SVD). Rank-deficient F: a missing u2 is any
+// unit vector orthogonal to u1, F = 0 gives R = I.
+// Accuracy: F^T F squares the condition number, so the SVD's R loses about kappa(F)^2 ulps in directions of tiny
+// sigma before its refinement; Newton's R is within a few ulps of the SVD's (tests/test_rotation3_header.py).
 //
 // Derivative (Stomakhin et al. 2012 technical note; ChainQueen, Hu et al. 2018b): with Omega = R^T dR skew and
 // S symmetric, the skew part of R^T dF = Omega S + dS is (Omega S + S Omega) / 2, and for Omega = [w]_x
@@ -21,17 +28,19 @@
 // eigen-directions of K with |sigma_j + sigma_k| <= rotation3_singular_eps are dropped (a pseudo-inverse): R is
 // treated as locally constant along them, like the 2D closed form at its singular set.
 // VJP: for G = dL/dR, let A = R^T G and g = (A21 - A12, A02 - A20, A10 - A01) (so <G, R [w]_x> = g . w);
-// then y = K^+ g and dL/dF = R [y]_x.
+// then y = K^+ g and dL/dF = R [y]_x. The forward returns K^+ beside R (a symmetric 3x3), so the VJP is a product.
 //
 // Materials (ids as material.h): 0 fixed-corotated P = 2 mu (F - R) + lam (J - 1) cof(F); 1 neo-Hookean
 // tau = mu (F F^T - I) + lam log(J) I, undefined for J <= 0 (returns false, tau = 0); 2 fluid tau = k J (J - 1) I,
 // k = lam + mu. cof(F) = J F^-T is written out, so J -> 0 stays finite.
 //
-// Straight-line code: every data-dependent choice (a Jacobi rotation's branch, the sort, the rank-deficient cases,
-// the pseudo-inverse) is a select (mpm_select) on a condition that is a bool here and a lane mask for a block of
-// particles in SIMD lanes (csrc/cpu/lanes.h), so the same source runs per particle (CPU, CUDA) and per block. The
-// Jacobi loop stops when no lane has anything left to rotate; a lane whose matrix has converged is left as it is by
-// the sweeps its neighbours still need, so each particle gets the values it gets alone.
+// Straight-line code: every data-dependent choice (Newton's or the SVD's R, a Jacobi rotation's branch, the sort, the
+// rank-deficient cases, the pseudo-inverse) is a select (mpm_select) on a condition that is a bool here and a lane
+// mask for a block of particles in SIMD lanes (csrc/cpu/lanes.h), so the same source runs per particle (CPU, CUDA)
+// and per block. The
+// Newton and Jacobi loops stop when no lane has anything left to do; a lane that has converged is left as it is by
+// the steps its neighbours still need, and the SVD runs only where some lane of the block needs it, so each particle
+// gets the values it gets alone.
 #pragma once
 
 #include "mpmtorch/common.h"
@@ -263,14 +272,16 @@ MPM_HOST_DEVICE Vec<T, 3> solve_rotation_system_3d(const Mat<T, 3>& V, const T s
   return matvec(V, gv);
 }
 
-// Closest rotation R = U V^T of F; also returns V and the signed sigma (S = V diag(sigma) V^T) for the VJP.
-// The SVD's R is then refined by kPolarRefineSteps Newton steps on skew(R^T F) = 0 (R <- R cay(K^+ axial)),
+// Closest rotation R = U V^T of F through the signed SVD; also returns K^+ (K = tr(S) I - S, S = R^T F; the
+// matrix the VJP solves with) as V diag(1 / (sigma_j + sigma_k)) V^T, its singular directions dropped.
+// The SVD's R is refined by kPolarRefineSteps Newton steps on skew(R^T F) = 0 (R <- R cay(K^+ axial)),
 // which recovers the accuracy F^T F loses for ill-conditioned F (float32 with sigma ratios of 1e5 and more).
 constexpr int kPolarRefineSteps = 2;
 
 template <typename T>
-MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F, Mat<T, 3>& V, T sigma[3]) {
-  Mat<T, 3> U;
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_by_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& K_inv) {
+  Mat<T, 3> U, V;
+  T sigma[3];
   signed_svd_3d(F, U, sigma, V);
   Mat<T, 3> R = matmul_nt(U, V);
   for (int it = 0; it < kPolarRefineSteps; ++it) {
@@ -290,44 +301,120 @@ MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F, Mat<T, 3>& V, 
       for (int j = 0; j < 3; ++j) Q.m[i][j] += c * (W.m[i][j] + W2.m[i][j]);
     R = matmul(R, Q);
   }
-  // Rayleigh quotients of the refined S = R^T F on V: the diagonal of K the VJP uses.
+  // Rayleigh quotients of the refined S = R^T F on V give the sums sigma_j + sigma_k of K's eigenvalues.
   const Mat<T, 3> S = matmul_tn(R, F);
   for (int i = 0; i < 3; ++i) {
     const Vec<T, 3> v = {{V.m[0][i], V.m[1][i], V.m[2][i]}};
     const Vec<T, 3> Sv = matvec(S, v);
     sigma[i] = v[0] * Sv[0] + v[1] * Sv[1] + v[2] * Sv[2];
   }
+  const auto eps = rotation3_singular_eps<T>();
+  T k_inv[3];
+  for (int i = 0; i < 3; ++i) {
+    const T k = sigma[(i + 1) % 3] + sigma[(i + 2) % 3];
+    k_inv[i] = mpm_select(k > eps, T(1) / k, T(0));
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      K_inv.m[i][j] = V.m[i][0] * k_inv[0] * V.m[j][0] + V.m[i][1] * k_inv[1] * V.m[j][1] +
+                      V.m[i][2] * k_inv[2] * V.m[j][2];
+  return R;
+}
+
+// Newton's iteration for the polar factor, X <- (X + X^-T) / 2 from X = F (Higham 1986), takes each singular value
+// sigma to (sigma + 1 / sigma) / 2 and keeps the singular vectors: for det F > 0 it converges quadratically to
+// R = U V^T, the rotation of the polar decomposition, with one division a step (X^-T = cof(X) / det X) and no
+// square root, where the SVD above takes a few Jacobi sweeps of three rotations each (two square roots and a division
+// a rotation), a sort, a Gram-Schmidt and two refinement steps (the stress op on F = I + 0.1 N: 0.42x the time in
+// float32, 0.33x in float64; README Speed, "Newton's polar iteration").
+// The error e of a singular value goes to e^2 / (2 (1 + e)), so a step that moved X by delta leaves an error of
+// about delta^2 / 2: a lane stops once |delta|_F^2 <= eps (machine epsilon), its next step below rounding. On the
+// peer scenes' deformation gradients (sigma within 0.87..1.17) float32 takes 3 steps, float64 4.
+// Unscaled, the iteration halves a sigma far from 1 each step before it converges quadratically, so 8 steps reach
+// rounding for sigma within about 0.07..13 in float64 (0.04..25 in float32). A lane not converged by then, and a lane
+// with det F <= 0 (an inverted F, whose R is not the polar factor; F = 0; NaN), takes the SVD instead.
+constexpr int kPolarNewtonMaxSteps = 8;
+
+// X = R(F) and K_inv = K^-1 by Newton's iteration; returns where it converged (a bool, or a lane mask). Elsewhere
+// X and K_inv are meaningless. A converged lane is not stepped again, so its values are those it gets alone.
+template <typename T>
+MPM_HOST_DEVICE auto closest_rotation_by_newton_3d(const Mat<T, 3>& F, Mat<T, 3>& X, Mat<T, 3>& K_inv)
+    -> decltype(T(0) > T(0)) {
+  const T eps = T(rot3_machine_eps<T>());
+  const auto positive = det_3d(F) > T(0);  // false on NaN
+  auto pending = positive;
+  X = F;
+  for (int step = 0; step < kPolarNewtonMaxSteps && mpm_any(pending); ++step) {
+    const Mat<T, 3> cof = cofactor_3d(X);
+    const T inv_det = T(1) / (X.m[0][0] * cof.m[0][0] + X.m[0][1] * cof.m[0][1] + X.m[0][2] * cof.m[0][2]);
+    T moved = T(0);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        const T x = T(0.5) * (X.m[i][j] + cof.m[i][j] * inv_det);
+        const T delta = x - X.m[i][j];
+        moved = moved + delta * delta;
+        X.m[i][j] = mpm_select(pending, x, X.m[i][j]);
+      }
+    pending = pending & !(moved <= eps);  // a NaN step stays pending, so it ends in the SVD
+  }
+  // K = tr(S) I - S for S = R^T F (symmetric at convergence; symmetrized), inverted by its cofactors: positive
+  // definite, its eigenvalues sigma_j + sigma_k at least twice the smallest singular value, which convergence within
+  // kPolarNewtonMaxSteps keeps within a factor of about 2^8 of the largest.
+  const Mat<T, 3> S = matmul_tn(X, F);
+  const T trS = S.m[0][0] + S.m[1][1] + S.m[2][2];
+  Mat<T, 3> K;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) K.m[i][j] = (i == j ? trS : T(0)) - T(0.5) * (S.m[i][j] + S.m[j][i]);
+  const Mat<T, 3> cofK = cofactor_3d(K);
+  const T inv_detK = T(1) / (K.m[0][0] * cofK.m[0][0] + K.m[0][1] * cofK.m[0][1] + K.m[0][2] * cofK.m[0][2]);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) K_inv.m[i][j] = cofK.m[i][j] * inv_detK;
+  return positive & !pending;
+}
+
+// R(F) and K^+ for the VJP: Newton's iteration where it converges, the SVD in the other lanes (evaluated only where
+// a lane needs it), so each particle gets the values it gets alone.
+template <typename T>
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F, Mat<T, 3>& K_inv) {
+  Mat<T, 3> R;
+  const auto newton = closest_rotation_by_newton_3d(F, R, K_inv);
+  if (mpm_any(!newton)) {
+    Mat<T, 3> K_svd;
+    const Mat<T, 3> R_svd = closest_rotation_by_svd_3d(F, K_svd);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        R.m[i][j] = mpm_select(newton, R.m[i][j], R_svd.m[i][j]);
+        K_inv.m[i][j] = mpm_select(newton, K_inv.m[i][j], K_svd.m[i][j]);
+      }
+  }
   return R;
 }
 
 template <typename T>
 MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d(const Mat<T, 3>& F) {
-  Mat<T, 3> V;
-  T sigma[3];
-  return closest_rotation_3d(F, V, sigma);
+  Mat<T, 3> K_inv;
+  return closest_rotation_3d(F, K_inv);
 }
 
-// VJP of R(F): G = dL/dR -> dL/dF = R [K^+ g]_x (file comment). R, V, sigma from closest_rotation_3d.
+// VJP of R(F): G = dL/dR -> dL/dF = R [K^+ g]_x (file comment). R and K^+ from closest_rotation_3d.
 template <typename T>
-MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d_vjp(const Mat<T, 3>& R, const Mat<T, 3>& V, const T sigma[3],
-                                                  const Mat<T, 3>& G) {
+MPM_HOST_DEVICE Mat<T, 3> closest_rotation_3d_vjp(const Mat<T, 3>& R, const Mat<T, 3>& K_inv, const Mat<T, 3>& G) {
   const Mat<T, 3> A = matmul_tn(R, G);
   Vec<T, 3> g;
   g[0] = A.m[2][1] - A.m[1][2];
   g[1] = A.m[0][2] - A.m[2][0];
   g[2] = A.m[1][0] - A.m[0][1];
-  return matmul(R, skew_3d(solve_rotation_system_3d(V, sigma, g)));
+  return matmul(R, skew_3d(matvec(K_inv, g)));
 }
 
 // Fixed-corotated (material 0) in 3D, tau = P F^T, and its VJP: straight-line code, so the same source runs per
 // particle and on a block of particles in SIMD lanes (csrc/cpu/lanes.h), as the 2D one in material.h.
-// Also returns the rotation's R, V and sigma (closest_rotation_3d), which the VJP below can take instead of
-// decomposing F again: the same values, so the same bits.
+// Also returns the rotation's R and K^+ (closest_rotation_3d), which the VJP below can take instead of decomposing F
+// again: the same values, so the same bits.
 template <typename T>
-MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& R, Mat<T, 3>& V,
-                                                    T sigma[3]) {
+MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam, Mat<T, 3>& R, Mat<T, 3>& K_inv) {
   const T J = det_3d(F);
-  R = closest_rotation_3d(F, V, sigma);
+  R = closest_rotation_3d(F, K_inv);
   const Mat<T, 3> cof = cofactor_3d(F);
   Mat<T, 3> P;
   for (int i = 0; i < 3; ++i)
@@ -337,16 +424,15 @@ MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T 
 
 template <typename T>
 MPM_HOST_DEVICE Mat<T, 3> fixed_corotated_stress_3d(const Mat<T, 3>& F, T mu, T lam) {
-  Mat<T, 3> R, V;
-  T sigma[3];
-  return fixed_corotated_stress_3d(F, mu, lam, R, V, sigma);
+  Mat<T, 3> R, K_inv;
+  return fixed_corotated_stress_3d(F, mu, lam, R, K_inv);
 }
 
-// The VJP given F's R, V and sigma from closest_rotation_3d (or the stress above).
+// The VJP given F's R and K^+ from closest_rotation_3d (or the stress above).
 template <typename T>
 MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
-                                                   const Mat<T, 3>& R, const Mat<T, 3>& V, const T sigma[3],
-                                                   Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
+                                                   const Mat<T, 3>& R, const Mat<T, 3>& K_inv, Mat<T, 3>& grad_F,
+                                                   T& grad_mu, T& grad_lam) {
   const T J = det_3d(F);
   const Mat<T, 3> cof = cofactor_3d(F);
   Mat<T, 3> P, FmR;
@@ -360,7 +446,7 @@ MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T l
   grad_F = matmul_tn(G, P);
   const T gP_cof = frobenius_dot(GP, cof);
   const Mat<T, 3> dcof = cross_cofactor_3d(GP, F);
-  const Mat<T, 3> dR = closest_rotation_3d_vjp(R, V, sigma, GP);
+  const Mat<T, 3> dR = closest_rotation_3d_vjp(R, K_inv, GP);
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
       grad_F.m[i][j] += T(2) * mu * (GP.m[i][j] - dR.m[i][j]) +
@@ -372,10 +458,9 @@ MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T l
 template <typename T>
 MPM_HOST_DEVICE void fixed_corotated_stress_3d_vjp(const Mat<T, 3>& F, T mu, T lam, const Mat<T, 3>& G,
                                                    Mat<T, 3>& grad_F, T& grad_mu, T& grad_lam) {
-  Mat<T, 3> V;
-  T sigma[3];
-  const Mat<T, 3> R = closest_rotation_3d(F, V, sigma);
-  fixed_corotated_stress_3d_vjp(F, mu, lam, G, R, V, sigma, grad_F, grad_mu, grad_lam);
+  Mat<T, 3> K_inv;
+  const Mat<T, 3> R = closest_rotation_3d(F, K_inv);
+  fixed_corotated_stress_3d_vjp(F, mu, lam, G, R, K_inv, grad_F, grad_mu, grad_lam);
 }
 
 // Returns false where the material is undefined (neo-Hookean with J <= 0); tau is then left as zero.
