@@ -286,11 +286,12 @@ void g2p_vjp_block(const int64_t* ps, int count, const G2PVjpLaneArgs<T, D>& a, 
         for (int c = 0; c < D; ++c) vi[c] = grid_v[k][c];
         L through_w = L(T(0));
         for (int c = 0; c < D; ++c) through_w += vi[c] * h[c];
-        for (int c = 0; c < D; ++c) {
-          grad_x[c] += gw[c] * through_w;
-          sum_wv[c] += w * vi[c];
-        }
+        for (int c = 0; c < D; ++c) grad_x[c] += gw[c] * through_w;
       });
+  // sum w v_i in a pass of its own, for registers as in p2g_vjp_block.
+  st.for_each_node(g, [&](int k, int32_t, const L& w, const Vec<L, D>&) {
+    for (int c = 0; c < D; ++c) sum_wv[c] += w * grid_v[k][c];
+  });
   const Vec<L, D> gCtv = matvec_t(grad_C_dinv, sum_wv);
   for (int c = 0; c < D; ++c) grad_x[c] = gx_dir[c] + (grad_x[c] - gCtv[c]);
 
@@ -362,8 +363,12 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   L grad_grid_mass[K][1], grad_grid_mom[K][D];
   st.template load_nodes<1>(g, a.grad_grid_mass, grad_grid_mass);
   st.template load_nodes<D>(g, a.grad_grid_mom, grad_grid_mom);
+  // Two passes over the nodes, each accumulator's sum in the scalar loop's order (the same values): dL/dx through
+  // the weights (it needs A and m v live), then the sums the weights multiply (sum w gP, dL/dA, dL/dm). In one pass
+  // their 16 accumulators and A did not fit AVX2's 16 registers, and the spills cost more than computing the weights
+  // twice (README Speed, "The node sums in two passes"; three passes, one a row of dL/dA, were slower).
   st.template for_each_node<true>(
-      g, [&](int k, int32_t, const L& w, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
+      g, [&](int k, int32_t, const L&, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
         const L gm = grad_grid_mass[k][0];
         Vec<L, D> gp;
         for (int c = 0; c < D; ++c) gp[c] = grad_grid_mom[k][c];
@@ -372,12 +377,17 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
         for (int c = 0; c < D; ++c) gp_dot_contrib += gp[c] * momentum[c];
         const L through_w = gm * m + gp_dot_contrib;
         for (int c = 0; c < D; ++c) grad_x[c] += gw[c] * through_w;
-        for (int c = 0; c < D; ++c) {
-          sum_wgp[c] += w * gp[c];
-          for (int d = 0; d < D; ++d) grad_A.m[c][d] += w * gp[c] * dpos[d];
-        }
-        grad_m += w * gm;
       });
+  st.for_each_node(g, [&](int k, int32_t, const L& w, const Vec<L, D>& dpos) {
+    const L gm = grad_grid_mass[k][0];
+    Vec<L, D> gp;
+    for (int c = 0; c < D; ++c) gp[c] = grad_grid_mom[k][c];
+    for (int c = 0; c < D; ++c) {
+      sum_wgp[c] += w * gp[c];
+      for (int d = 0; d < D; ++d) grad_A.m[c][d] += w * gp[c] * dpos[d];
+    }
+    grad_m += w * gm;
+  });
   for (int c = 0; c < D; ++c) grad_m += vp[c] * sum_wgp[c];
   const Vec<L, D> At = matvec_t(A, sum_wgp);
   Vec<L, D> grad_v;
