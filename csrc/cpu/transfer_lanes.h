@@ -363,10 +363,10 @@ void p2g_vjp_block(int64_t block, const P2GVjpLaneArgs<T, D>& a, const GridSpec<
   L grad_grid_mass[K][1], grad_grid_mom[K][D];
   st.template load_nodes<1>(g, a.grad_grid_mass, grad_grid_mass);
   st.template load_nodes<D>(g, a.grad_grid_mom, grad_grid_mom);
-  // Two passes over the nodes, each accumulator's sum in the scalar loop's order (the same values): dL/dx through
-  // the weights (it needs A and m v live), then the sums the weights multiply (sum w gP, dL/dA, dL/dm). In one pass
-  // their 16 accumulators and A did not fit AVX2's 16 registers, and the spills cost more than computing the weights
-  // twice (README Speed, "The node sums in two passes"; three passes, one a row of dL/dA, were slower).
+  // Two passes over the nodes, each accumulator's sum in the scalar loop's order: dL/dx through the weights (it
+  // needs A and m v live), then the sums the weights multiply (sum w gP, dL/dA, dL/dm). In one pass their 16
+  // accumulators and A did not fit AVX2's 16 registers, and the spills cost more than computing the weights twice
+  // (README Speed, "The node sums in two passes"; three passes, one a row of dL/dA each, were slower).
   st.template for_each_node<true>(
       g, [&](int k, int32_t, const L&, const Vec<L, D>& gw, const Vec<L, D>& dpos) {
         const L gm = grad_grid_mass[k][0];
