@@ -37,10 +37,9 @@
 // Straight-line code: every data-dependent choice (Newton's or the SVD's R, a Jacobi rotation's branch, the sort, the
 // rank-deficient cases, the pseudo-inverse) is a select (mpm_select) on a condition that is a bool here and a lane
 // mask for a block of particles in SIMD lanes (csrc/cpu/lanes.h), so the same source runs per particle (CPU, CUDA)
-// and per block. The
-// Newton and Jacobi loops stop when no lane has anything left to do; a lane that has converged is left as it is by
-// the steps its neighbours still need, and the SVD runs only where some lane of the block needs it, so each particle
-// gets the values it gets alone.
+// and per block. The Newton and Jacobi loops stop when no lane has anything left to do; a lane that has converged is
+// left as it is by the steps its neighbours still need, and the SVD runs only where some lane of the block needs it,
+// so each particle gets the values it gets alone.
 #pragma once
 
 #include "mpmtorch/common.h"
@@ -358,8 +357,8 @@ MPM_HOST_DEVICE auto closest_rotation_by_newton_3d(const Mat<T, 3>& F, Mat<T, 3>
     pending = pending & !(moved <= eps);  // a NaN step stays pending, so it ends in the SVD
   }
   // K = tr(S) I - S for S = R^T F (symmetric at convergence; symmetrized), inverted by its cofactors: positive
-  // definite, its eigenvalues sigma_j + sigma_k at least twice the smallest singular value, which convergence within
-  // kPolarNewtonMaxSteps keeps within a factor of about 2^8 of the largest.
+  // definite, its eigenvalues sigma_j + sigma_k at least twice the smallest singular value, which is above about 0.07
+  // wherever the iteration converged (K is singular only on the SVD's lanes).
   const Mat<T, 3> S = matmul_tn(X, F);
   const T trS = S.m[0][0] + S.m[1][1] + S.m[2][2];
   Mat<T, 3> K;
