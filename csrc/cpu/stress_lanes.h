@@ -76,9 +76,13 @@ void fixed_corotated_stress_block(const T* F, const T* mu, const T* lam, int64_t
   const L mup = L::gather(mu, particle), lamp = L::gather(lam, particle);
   Mat<L, D> t;
   if constexpr (D == 3) {
-    Mat<L, 3> R, K_inv;
-    t = fixed_corotated_stress_3d(Fp, mup, lamp, R, K_inv);
-    if (kept != nullptr) kept->store(p0, R, K_inv);
+    if (kept != nullptr) {
+      Mat<L, 3> R, K_inv;
+      t = fixed_corotated_stress_3d(Fp, mup, lamp, R, K_inv);
+      kept->store(p0, R, K_inv);
+    } else {
+      t = fixed_corotated_stress_3d(Fp, mup, lamp);  // K^+ unused, so the compiler drops its computation
+    }
   } else {
     t = fixed_corotated_stress(Fp, mup, lamp);
   }

@@ -259,20 +259,26 @@ MPM_HOST_DEVICE void signed_svd_3d(const Mat<T, 3>& F, Mat<T, 3>& U, T sigma[3],
   }
 }
 
-// y = V diag(1 / (sigma_j + sigma_k)) V^T g = K^+ g, K = tr(S) I - S, dropping the singular directions.
+// K^+ = V diag(1 / (sigma_j + sigma_k)) V^T for K = tr(S) I - S, S = V diag(sigma) V^T, its singular directions
+// (|sigma_j + sigma_k| <= rotation3_singular_eps) dropped.
 template <typename T>
-MPM_HOST_DEVICE Vec<T, 3> solve_rotation_system_3d(const Mat<T, 3>& V, const T sigma[3], const Vec<T, 3>& g) {
-  Vec<T, 3> gv = matvec_t(V, g);
+MPM_HOST_DEVICE Mat<T, 3> rotation_system_inverse_3d(const Mat<T, 3>& V, const T sigma[3]) {
   const auto eps = rotation3_singular_eps<T>();
+  T k_inv[3];
   for (int i = 0; i < 3; ++i) {
     const T k = sigma[(i + 1) % 3] + sigma[(i + 2) % 3];
-    gv[i] = mpm_select(k > eps, gv[i] / k, T(0));
+    k_inv[i] = mpm_select(k > eps, T(1) / k, T(0));
   }
-  return matvec(V, gv);
+  Mat<T, 3> K_inv;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      K_inv.m[i][j] = V.m[i][0] * k_inv[0] * V.m[j][0] + V.m[i][1] * k_inv[1] * V.m[j][1] +
+                      V.m[i][2] * k_inv[2] * V.m[j][2];
+  return K_inv;
 }
 
 // Closest rotation R = U V^T of F through the signed SVD; also returns K^+ (K = tr(S) I - S, S = R^T F; the
-// matrix the VJP solves with) as V diag(1 / (sigma_j + sigma_k)) V^T, its singular directions dropped.
+// matrix the VJP solves with), its singular directions dropped.
 // The SVD's R is refined by kPolarRefineSteps Newton steps on skew(R^T F) = 0 (R <- R cay(K^+ axial)),
 // which recovers the accuracy F^T F loses for ill-conditioned F (float32 with sigma ratios of 1e5 and more).
 constexpr int kPolarRefineSteps = 2;
@@ -283,13 +289,14 @@ MPM_HOST_DEVICE Mat<T, 3> closest_rotation_by_svd_3d(const Mat<T, 3>& F, Mat<T, 
   T sigma[3];
   signed_svd_3d(F, U, sigma, V);
   Mat<T, 3> R = matmul_nt(U, V);
+  const Mat<T, 3> K_inv_svd = rotation_system_inverse_3d(V, sigma);  // the refinement's, from the SVD's sigma
   for (int it = 0; it < kPolarRefineSteps; ++it) {
     const Mat<T, 3> Sp = matmul_tn(R, F);
     Vec<T, 3> h;
     h[0] = Sp.m[2][1] - Sp.m[1][2];
     h[1] = Sp.m[0][2] - Sp.m[2][0];
     h[2] = Sp.m[1][0] - Sp.m[0][1];
-    Vec<T, 3> w = solve_rotation_system_3d(V, sigma, h);
+    Vec<T, 3> w = matvec(K_inv_svd, h);
     for (int i = 0; i < 3; ++i) w[i] *= T(0.5);
     // Cayley map of [w]_x: an exact rotation of angle 2 atan|w|, no trigonometry.
     const Mat<T, 3> W = skew_3d(w);
@@ -300,23 +307,14 @@ MPM_HOST_DEVICE Mat<T, 3> closest_rotation_by_svd_3d(const Mat<T, 3>& F, Mat<T, 
       for (int j = 0; j < 3; ++j) Q.m[i][j] += c * (W.m[i][j] + W2.m[i][j]);
     R = matmul(R, Q);
   }
-  // Rayleigh quotients of the refined S = R^T F on V give the sums sigma_j + sigma_k of K's eigenvalues.
+  // Rayleigh quotients of the refined S = R^T F on V: the sigma whose sums are K's eigenvalues for the VJP.
   const Mat<T, 3> S = matmul_tn(R, F);
   for (int i = 0; i < 3; ++i) {
     const Vec<T, 3> v = {{V.m[0][i], V.m[1][i], V.m[2][i]}};
     const Vec<T, 3> Sv = matvec(S, v);
     sigma[i] = v[0] * Sv[0] + v[1] * Sv[1] + v[2] * Sv[2];
   }
-  const auto eps = rotation3_singular_eps<T>();
-  T k_inv[3];
-  for (int i = 0; i < 3; ++i) {
-    const T k = sigma[(i + 1) % 3] + sigma[(i + 2) % 3];
-    k_inv[i] = mpm_select(k > eps, T(1) / k, T(0));
-  }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j)
-      K_inv.m[i][j] = V.m[i][0] * k_inv[0] * V.m[j][0] + V.m[i][1] * k_inv[1] * V.m[j][1] +
-                      V.m[i][2] * k_inv[2] * V.m[j][2];
+  K_inv = rotation_system_inverse_3d(V, sigma);
   return R;
 }
 
